@@ -1,0 +1,60 @@
+"""The backend protocol: what a target provides to compile and run a model."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import TYPE_CHECKING, Any, ClassVar, Protocol
+
+import numpy as np
+import onnx_ir as ir
+
+if TYPE_CHECKING:
+    from edgec.artifact import Artifact
+    from edgec.pipeline import PassContext, PipelineResult
+    from edgec.report import CompileReport
+
+
+@dataclass
+class RunResult:
+    """Outputs of one inference, with the time it took.
+
+    ``predicted_latency_s`` is the target board's latency as the backend estimates
+    it (None where the backend runs on the host for real); ``host_seconds`` is the
+    wall time the run took on this machine.
+    """
+
+    outputs: dict[str, np.ndarray]
+    host_seconds: float
+    predicted_latency_s: float | None = None
+    details: dict[str, Any] = field(default_factory=dict)
+
+
+class Executable(Protocol):
+    """A loaded artifact, ready to run."""
+
+    input_names: list[str]
+    output_names: list[str]
+
+    def input_shapes(self) -> dict[str, tuple[int, ...]]: ...
+
+    def run(self, inputs: dict[str, np.ndarray]) -> RunResult: ...
+
+
+class Backend(Protocol):
+    """A compilation target.
+
+    ``default_pipeline`` names the passes run before :meth:`compile`. ``compile``
+    writes the artifact's files into ``out_dir`` (a temporary directory the caller
+    renames when complete) and returns the report; ``load`` opens an artifact.
+    """
+
+    name: ClassVar[str]
+    description: ClassVar[str]
+    default_pipeline: ClassVar[tuple[str, ...]]
+
+    def compile(
+        self, model: ir.Model, ctx: PassContext, pipeline: PipelineResult, out_dir: Path
+    ) -> CompileReport: ...
+
+    def load(self, artifact: Artifact) -> Executable: ...

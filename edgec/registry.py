@@ -1,0 +1,135 @@
+"""Discovery of passes and backends through ``importlib.metadata`` entry points.
+
+Built-in passes and backends register through the same groups as third-party
+plugins (``edgec.passes``, ``edgec.backends``): one path for all. A plugin that
+fails to import, does not satisfy the protocol, or reuses a taken name is an
+error naming the distribution it came from. Plugins can be blocked by name.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import inspect
+from dataclasses import dataclass
+from importlib import metadata
+from typing import Any
+
+from edgec.errors import PluginError, UnknownNameError
+from edgec.pipeline import Pass
+
+PASS_GROUP = "edgec.passes"
+BACKEND_GROUP = "edgec.backends"
+
+
+@dataclass(frozen=True)
+class PluginInfo:
+    """Where a registered pass or backend came from."""
+
+    name: str
+    kind: str  # "pass" or "backend"
+    distribution: str
+    value: str  # "module:attr"
+
+
+def _distribution_name(ep: metadata.EntryPoint) -> str:
+    dist = getattr(ep, "dist", None)
+    return dist.metadata["Name"] if dist is not None else "<unknown distribution>"
+
+
+def _check_pass(obj: Any, ep_name: str) -> str | None:
+    """Return why ``obj`` is not a valid pass class, or None."""
+    if not inspect.isclass(obj):
+        return f"{obj!r} is not a class"
+    if not callable(getattr(obj, "run", None)):
+        return "it has no run(model, ctx) method"
+    if getattr(obj, "name", None) != ep_name:
+        return f"its name attribute {getattr(obj, 'name', None)!r} differs from the entry point name {ep_name!r}"
+    if getattr(obj, "kind", None) not in ("transform", "analysis"):
+        return f"its kind {getattr(obj, 'kind', None)!r} is neither 'transform' nor 'analysis'"
+    options = getattr(obj, "Options", None)
+    if not (inspect.isclass(options) and dataclasses.is_dataclass(options)):
+        return "its Options is not a dataclass"
+    if not options.__dataclass_params__.frozen:
+        return "its Options dataclass is not frozen"
+    return None
+
+
+def _check_backend(obj: Any, ep_name: str) -> str | None:
+    """Return why ``obj`` is not a valid backend class, or None."""
+    if not inspect.isclass(obj):
+        return f"{obj!r} is not a class"
+    for method in ("compile", "load"):
+        if not callable(getattr(obj, method, None)):
+            return f"it has no {method}() method"
+    if getattr(obj, "name", None) != ep_name:
+        return f"its name attribute {getattr(obj, 'name', None)!r} differs from the entry point name {ep_name!r}"
+    if not isinstance(getattr(obj, "default_pipeline", None), (tuple, list)):
+        return "its default_pipeline is not a tuple of pass names"
+    return None
+
+
+class Registry:
+    """The passes and backends available, discovered once from entry points."""
+
+    def __init__(self, blocked: frozenset[str] | set[str] = frozenset()) -> None:
+        self.blocked = frozenset(blocked)
+        self.passes: dict[str, type[Pass]] = {}
+        self.backends: dict[str, type] = {}
+        self.info: dict[tuple[str, str], PluginInfo] = {}
+        self._discover("pass", PASS_GROUP, self.passes, _check_pass)
+        self._discover("backend", BACKEND_GROUP, self.backends, _check_backend)
+
+    def _discover(self, kind: str, group: str, table: dict[str, Any], check) -> None:
+        seen: dict[str, str] = {}
+        for ep in metadata.entry_points(group=group):
+            dist = _distribution_name(ep)
+            if ep.name in self.blocked:
+                continue
+            key = f"{dist}:{ep.value}"
+            if ep.name in seen:
+                if seen[ep.name] == key:  # the same distribution visible twice on sys.path
+                    continue
+                first = seen[ep.name].split(":")[0]
+                raise PluginError(f"{kind} {ep.name!r} is registered twice: by {first} and by {dist}")
+            seen[ep.name] = key
+            try:
+                obj = ep.load()
+            except Exception as exc:
+                raise PluginError(
+                    f"{kind} plugin {ep.name!r} from {dist} failed to load ({ep.value}): {exc}"
+                ) from exc
+            problem = check(obj, ep.name)
+            if problem:
+                raise PluginError(f"{kind} plugin {ep.name!r} from {dist} is invalid: {problem}")
+            table[ep.name] = obj
+            self.info[(kind, ep.name)] = PluginInfo(ep.name, kind, dist, ep.value)
+
+    def get_pass(self, name: str) -> Pass:
+        if name not in self.passes:
+            raise UnknownNameError("pass", name, list(self.passes))
+        return self.passes[name]()
+
+    def get_backend(self, name: str) -> Any:
+        if name not in self.backends:
+            raise UnknownNameError("target", name, list(self.backends))
+        return self.backends[name]()
+
+
+_default: dict[frozenset[str], Registry] = {}
+
+
+def default_registry(blocked: frozenset[str] | set[str] = frozenset()) -> Registry:
+    """The registry for this process (rebuilt by :func:`reset` after sys.path changes)."""
+    key = frozenset(blocked)
+    if key not in _default:
+        _default[key] = Registry(key)
+    return _default[key]
+
+
+def reset() -> None:
+    """Forget discovered plugins, so the next lookup scans entry points again."""
+    _default.clear()
+    metadata.distributions.cache_clear() if hasattr(metadata.distributions, "cache_clear") else None
+    import importlib
+
+    importlib.invalidate_caches()

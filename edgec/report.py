@@ -1,0 +1,107 @@
+"""The compile report: ``report.json`` for scripts, ``report.md`` for people.
+
+The JSON fields are a contract (see DESIGN.md): ``target, model, latency_ms, fps,
+bpu, cpu, transfers, ddr_bytes, isu, quantization, passes``. Backends fill the
+fields that apply to them and leave the others ``null``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+from edgec.pipeline import Diagnostic, PassRecord
+
+
+@dataclass
+class CompileReport:
+    target: str
+    model: str
+    latency_ms: float | None = None
+    fps: float | None = None
+    bpu: dict[str, Any] | None = None
+    cpu: dict[str, Any] | None = None
+    transfers: dict[str, Any] | None = None
+    ddr_bytes: int | None = None
+    isu: dict[str, Any] | None = None
+    quantization: dict[str, Any] | None = None
+    passes: list[PassRecord] = field(default_factory=list)
+    inputs: dict[str, list[int]] = field(default_factory=dict)
+    outputs: dict[str, list[int]] = field(default_factory=dict)
+    host: dict[str, Any] | None = None
+    notes: list[str] = field(default_factory=list)
+    diagnostics: list[Diagnostic] = field(default_factory=list)
+    # Extra markdown sections a backend adds to report.md: (title, body).
+    sections: list[tuple[str, str]] = field(default_factory=list)
+
+    def to_dict(self) -> dict[str, Any]:
+        data = dataclasses.asdict(self)
+        data.pop("sections")
+        data["diagnostics"] = [dataclasses.asdict(d) for d in self.diagnostics]
+        return data
+
+    def write(self, out_dir: Path) -> None:
+        (out_dir / "report.json").write_text(json.dumps(self.to_dict(), indent=2, default=_json_default) + "\n")
+        (out_dir / "report.md").write_text(self.to_markdown())
+
+    def to_markdown(self) -> str:
+        lines = [f"# edgec report: {self.model} on {self.target}", ""]
+        if self.latency_ms is not None:
+            fps = f" ({self.fps:.1f} FPS)" if self.fps else ""
+            lines += [f"**Latency: {self.latency_ms:.3f} ms**{fps}", ""]
+        summary = [
+            ("BPU", self.bpu),
+            ("CPU", self.cpu),
+            ("Transfers", self.transfers),
+            ("ISU", self.isu),
+            ("Quantization", self.quantization),
+            ("Host measurement", self.host),
+        ]
+        rows = [(title, _inline(value)) for title, value in summary if value]
+        if self.ddr_bytes is not None:
+            rows.append(("DDR traffic", f"{self.ddr_bytes / 2**20:.2f} MiB"))
+        if rows:
+            lines += ["| | |", "|---|---|"] + [f"| {t} | {v} |" for t, v in rows] + [""]
+        lines += ["## Inputs and outputs", "", "| name | kind | shape |", "|---|---|---|"]
+        lines += [f"| {n} | input | {s} |" for n, s in self.inputs.items()]
+        lines += [f"| {n} | output | {s} |" for n, s in self.outputs.items()]
+        lines += ["", "## Passes", "", "| pass | seconds | modified | stats |", "|---|---|---|---|"]
+        for r in self.passes:
+            state = "disabled" if r.skipped else ("yes" if r.modified else "no")
+            lines.append(f"| {r.name} | {r.seconds:.3f} | {state} | {_inline(r.stats)} |")
+        lines.append("")
+        for title, body in self.sections:
+            lines += [f"## {title}", "", body.rstrip(), ""]
+        if self.notes:
+            lines += ["## Notes", ""] + [f"- {n}" for n in self.notes] + [""]
+        if self.diagnostics:
+            lines += ["## Diagnostics", ""] + [f"- {d}" for d in self.diagnostics[:200]]
+            if len(self.diagnostics) > 200:
+                lines.append(f"- ... and {len(self.diagnostics) - 200} more (see report.json)")
+            lines.append("")
+        return "\n".join(lines)
+
+
+def _inline(value: Any) -> str:
+    if isinstance(value, dict):
+        return ", ".join(f"{k}: {_fmt(v)}" for k, v in value.items() if not isinstance(v, (list, dict)))
+    return _fmt(value)
+
+
+def _fmt(value: Any) -> str:
+    if isinstance(value, float):
+        return f"{value:.4g}"
+    return str(value)
+
+
+def _json_default(value: Any) -> Any:
+    if hasattr(value, "item"):
+        return value.item()
+    if isinstance(value, (set, frozenset, tuple)):
+        return list(value)
+    if isinstance(value, Path):
+        return str(value)
+    raise TypeError(f"not JSON serialisable: {type(value).__name__}")

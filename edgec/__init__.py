@@ -1,0 +1,23 @@
+"""edgec: compile trained robot policies for the RDK X5 and run them in real-time control loops."""
+
+from edgec.artifact import Artifact, load_artifact
+from edgec.compiler import compile_model
+from edgec.errors import EdgecError
+from edgec.pipeline import Diagnostic, Pass, PassContext, PassResult
+
+compile = compile_model  # noqa: A001 - the public name
+load = load_artifact
+
+__all__ = [
+    "Artifact",
+    "Diagnostic",
+    "EdgecError",
+    "Pass",
+    "PassContext",
+    "PassResult",
+    "compile",
+    "compile_model",
+    "load",
+    "load_artifact",
+]
+__version__ = "0.1.0"

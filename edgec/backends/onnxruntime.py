@@ -1,0 +1,108 @@
+"""The host backend: the model as onnxruntime runs it on this PC (the reference)."""
+
+from __future__ import annotations
+
+import time
+from pathlib import Path
+from typing import ClassVar
+
+import numpy as np
+import onnx_ir as ir
+
+from edgec import ir as eir
+from edgec.artifact import Artifact, write_program
+from edgec.backends.base import RunResult
+from edgec.errors import BackendError
+from edgec.pipeline import PassContext, PipelineResult
+from edgec.report import CompileReport
+
+
+def value_shapes(values) -> dict[str, list[int]]:
+    """Static shapes of graph inputs or outputs (symbolic dims as -1)."""
+    shapes = {}
+    for v in values:
+        dims = v.shape.dims if v.shape is not None else ()
+        shapes[v.name] = [d if isinstance(d, int) else -1 for d in dims]
+    return shapes
+
+
+def check_inputs(inputs: dict[str, np.ndarray], expected: dict[str, tuple[int, ...]]) -> None:
+    """Raise a BackendError naming the first missing, unknown or misshapen input."""
+    for name in inputs:
+        if name not in expected:
+            raise BackendError(f"unknown input {name!r}; the model takes {', '.join(expected)}")
+    for name, shape in expected.items():
+        if name not in inputs:
+            raise BackendError(f"missing input {name!r} of shape {list(shape)}")
+        got = tuple(np.shape(inputs[name]))
+        if len(got) != len(shape) or any(s not in (-1, g) for s, g in zip(shape, got)):
+            raise BackendError(f"input {name!r} has shape {list(got)}, the model expects {list(shape)}")
+
+
+def measure_latency(session, inputs: dict[str, np.ndarray], *, runs: int = 5, budget_s: float = 3.0) -> dict:
+    """Median host latency of ``session`` over a few runs after one warm-up."""
+    session.run(None, inputs)
+    times: list[float] = []
+    deadline = time.perf_counter() + budget_s
+    while len(times) < runs and (not times or time.perf_counter() < deadline):
+        start = time.perf_counter()
+        session.run(None, inputs)
+        times.append(time.perf_counter() - start)
+    return {
+        "median_ms": float(np.median(times) * 1e3),
+        "min_ms": float(np.min(times) * 1e3),
+        "runs": len(times),
+    }
+
+
+class OnnxRuntimeExecutable:
+    """An artifact loaded in onnxruntime on this machine."""
+
+    def __init__(self, model_path: Path) -> None:
+        self.session = eir.ort_session(model_path)
+        self.input_names = [i.name for i in self.session.get_inputs()]
+        self.output_names = [o.name for o in self.session.get_outputs()]
+        self._shapes = {
+            i.name: tuple(d if isinstance(d, int) else -1 for d in i.shape) for i in self.session.get_inputs()
+        }
+
+    def input_shapes(self) -> dict[str, tuple[int, ...]]:
+        return dict(self._shapes)
+
+    def run(self, inputs: dict[str, np.ndarray]) -> RunResult:
+        check_inputs(inputs, self._shapes)
+        start = time.perf_counter()
+        values = self.session.run(None, inputs)
+        elapsed = time.perf_counter() - start
+        return RunResult(dict(zip(self.output_names, values)), elapsed)
+
+
+class OnnxRuntimeBackend:
+    """The host (PC) reference: runs the simplified model in onnxruntime."""
+
+    name: ClassVar[str] = "onnxruntime"
+    description: ClassVar[str] = "host reference (PC): the float model in onnxruntime, latency measured here"
+    default_pipeline: ClassVar[tuple[str, ...]] = ("simplify",)
+
+    def compile(self, model: ir.Model, ctx: PassContext, pipeline: PipelineResult, out_dir: Path) -> CompileReport:
+        eir.save_model(model, out_dir / "model.onnx")
+        session = eir.ort_session(out_dir / "model.onnx")
+        host = measure_latency(session, eir.random_inputs(session, seed=0))
+        write_program(out_dir, self.name, inputs=value_shapes(model.graph.inputs), outputs=value_shapes(model.graph.outputs))
+        return CompileReport(
+            target=self.name,
+            model=ctx.analyses.get("model_name", model.graph.name or "model"),
+            latency_ms=host["median_ms"],
+            fps=1e3 / host["median_ms"] if host["median_ms"] > 0 else None,
+            passes=pipeline.records,
+            inputs=value_shapes(model.graph.inputs),
+            outputs=value_shapes(model.graph.outputs),
+            host=host,
+            notes=["latency measured on this machine with onnxruntime (CPU), median after one warm-up run"],
+            diagnostics=pipeline.diagnostics,
+        )
+
+    def load(self, artifact: Artifact) -> OnnxRuntimeExecutable:
+        if not artifact.model_path.is_file():
+            raise BackendError(f"{artifact.path}: missing {artifact.model_path.name}")
+        return OnnxRuntimeExecutable(artifact.model_path)

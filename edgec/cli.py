@@ -1,0 +1,320 @@
+"""The ``edgec`` command line.
+
+Every user error prints one line ``edgec: error: ...`` on stderr and exits 2; a
+traceback appears only with ``--debug``.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+from collections import Counter
+from pathlib import Path
+from typing import Any
+
+import click
+import numpy as np
+from rich.console import Console
+from rich.table import Table
+
+from edgec.errors import EdgecError, OptionError
+
+console = Console()
+err_console = Console(stderr=True)
+
+ZOO_PREFIX = "zoo:"
+DEFAULT_MODEL = "zoo:act"
+
+
+def zoo_cache_dir() -> Path:
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base) / "edgec" / "zoo"
+
+
+def resolve_model(model: str, status) -> Path:
+    """A file path as given, or ``zoo:NAME``: a bundled reference model exported once and cached."""
+    if not model.startswith(ZOO_PREFIX):
+        path = Path(model)
+        if not path.exists():
+            raise OptionError(f"model file {model} does not exist")
+        return path
+    name = model[len(ZOO_PREFIX):]
+    try:
+        from edgec.zoo.export import ZOO, export_onnx
+    except ImportError as exc:
+        raise OptionError(f"the bundled models need torch: pip install 'edgec[torch]' ({exc})") from None
+    if name not in ZOO:
+        raise OptionError(f"unknown bundled model {name!r}; available: {', '.join(sorted(ZOO))}")
+    path = zoo_cache_dir() / f"{name}.onnx"
+    if not path.exists():
+        status(f"exporting the bundled model {name!r} from torch to {path}")
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(".onnx.tmp")
+        export_onnx(name, tmp)
+        tmp.rename(path)
+    return path
+
+
+class _Status:
+    """A one-line progress display on stderr (a spinner on a terminal, plain lines otherwise)."""
+
+    def __init__(self, enabled: bool = True) -> None:
+        self.enabled = enabled
+        self._status = None
+
+    def __enter__(self) -> _Status:
+        if self.enabled and err_console.is_terminal:
+            self._status = err_console.status("starting")
+            self._status.__enter__()
+        return self
+
+    def __call__(self, message: str) -> None:
+        if not self.enabled:
+            return
+        if self._status is not None:
+            self._status.update(message)
+        else:
+            err_console.print(f"[dim]edgec: {message}[/dim]", highlight=False)
+
+    def __exit__(self, *exc) -> None:
+        if self._status is not None:
+            self._status.__exit__(*exc)
+
+
+@click.group(context_settings={"help_option_names": ["-h", "--help"]})
+@click.option("--debug", is_flag=True, help="Show tracebacks for errors.")
+@click.option("--block-plugin", "blocked", multiple=True, metavar="NAME", help="Ignore the pass or backend plugin NAME.")
+@click.version_option(package_name="edgec")
+@click.pass_context
+def cli(ctx: click.Context, debug: bool, blocked: tuple[str, ...]) -> None:
+    """edgec: compile robot policies for the RDK X5 and run them in control loops."""
+    ctx.obj = {"debug": debug, "blocked": frozenset(blocked)}
+
+
+def _registry(ctx: click.Context):
+    from edgec.registry import default_registry
+
+    return default_registry(ctx.obj["blocked"])
+
+
+def _split(values: tuple[str, ...]) -> list[str]:
+    return [v.strip() for item in values for v in item.split(",") if v.strip()]
+
+
+@cli.command()
+@click.argument("model", required=False, default=DEFAULT_MODEL)
+@click.option("--target", "-t", default="x5", show_default=True, help="Backend to compile for (see `edgec targets`).")
+@click.option("--output", "-o", type=click.Path(path_type=Path), help="Artifact directory [default: out/<model>-<target>].")
+@click.option("--passes", "passes", help="Comma-separated pipeline replacing the target's default.")
+@click.option("--disable", multiple=True, metavar="PASS", help="Skip a pass of the pipeline (repeatable or comma-separated).")
+@click.option("--set", "settings", multiple=True, metavar="PASS.OPTION=VALUE", help="A pass option.")
+@click.option("--calib", help="Calibration data: FILE.npz, a directory of samples, or 'random'.")
+@click.option("--run-on-cpu", multiple=True, metavar="NODE", help="Force a node onto the CPU (x5).")
+@click.option("--run-on-bpu", multiple=True, metavar="NODE", help="Force a node onto the BPU (x5).")
+@click.option("--dtype-override", multiple=True, metavar="NODE=DTYPE", help="Per-node quantization dtype (x5).")
+@click.option("--verify", is_flag=True, help="Check after every transform pass that the outputs are unchanged.")
+@click.option("--byte-budget", type=float, default=4.0, show_default=True, help="Largest allocation allowed, GiB.")
+@click.option("--quiet", "-q", is_flag=True, help="No progress display.")
+@click.pass_context
+def compile(ctx: click.Context, model: str, target: str, output: Path | None, passes: str | None,
+            disable: tuple[str, ...], settings: tuple[str, ...], calib: str | None, run_on_cpu: tuple[str, ...],
+            run_on_bpu: tuple[str, ...], dtype_override: tuple[str, ...], verify: bool, byte_budget: float,
+            quiet: bool) -> None:
+    """Compile MODEL (an ONNX file, or zoo:NAME; default: the bundled ACT) into an artifact."""
+    from edgec.compiler import compile_model, parse_pass_options
+
+    registry = _registry(ctx)
+    backend = registry.get_backend(target)  # unknown target: fail before any work
+    options: dict[str, dict[str, Any]] = parse_pass_options(settings)
+    for key, values in (("run_on_cpu", run_on_cpu), ("run_on_bpu", run_on_bpu)):
+        if values:
+            options.setdefault("partition", {})[key] = ",".join(_split(values))
+    if dtype_override:
+        options.setdefault("quantize", {})["dtype_override"] = ",".join(_split(dtype_override))
+    pass_list = _split((passes,)) if passes else None
+    with _Status(not quiet) as status:
+        path = resolve_model(model, status)
+        stem = Path(model[len(ZOO_PREFIX):] if model.startswith(ZOO_PREFIX) else path.stem).name
+        output = output or Path("out") / f"{stem}-{target}"
+        if calib is None and "quantize" in (pass_list or backend.default_pipeline):
+            err_console.print("edgec: warning: no --calib given: calibrating on random inputs, "
+                              "so accuracy figures mean little", highlight=False)
+            calib = "random"
+        artifact = compile_model(
+            path, target, output, passes=pass_list, disable=_split(disable), options=options,
+            calibration=calib, verify=verify, byte_budget=int(byte_budget * 2**30),
+            blocked_plugins=ctx.obj["blocked"], progress=status, model_name=stem,
+        )
+    _print_summary(artifact)
+
+
+def _print_summary(artifact) -> None:
+    report = artifact.report
+    table = Table(title=f"{report.get('model')} -> {report.get('target')}", show_header=False)
+    table.add_row("artifact", str(artifact.path))
+    if report.get("latency_ms") is not None:
+        table.add_row("latency", f"{report['latency_ms']:.3f} ms ({report.get('fps') or 0:.1f} FPS)")
+    for key in ("bpu", "cpu", "transfers", "isu", "quantization"):
+        if report.get(key):
+            table.add_row(key, ", ".join(f"{k}={_short(v)}" for k, v in report[key].items() if not isinstance(v, (list, dict))))
+    table.add_row("passes", ", ".join(f"{p['name']} {p['seconds']:.2f}s" for p in report.get("passes", []) if not p.get("skipped")))
+    console.print(table)
+    console.print(f"report: {artifact.path / 'report.md'}")
+
+
+def _short(value: Any) -> str:
+    return f"{value:.4g}" if isinstance(value, float) else str(value)
+
+
+@cli.command()
+@click.argument("model", required=False, default=DEFAULT_MODEL)
+@click.option("--target", "-t", default="x5", show_default=True)
+@click.option("--disable", multiple=True, metavar="PASS")
+@click.option("--set", "settings", multiple=True, metavar="PASS.OPTION=VALUE")
+@click.option("--run-on-cpu", multiple=True, metavar="NODE")
+@click.option("--run-on-bpu", multiple=True, metavar="NODE")
+@click.pass_context
+def check(ctx: click.Context, model: str, target: str, disable: tuple[str, ...], settings: tuple[str, ...],
+          run_on_cpu: tuple[str, ...], run_on_bpu: tuple[str, ...]) -> None:
+    """Show where each node of MODEL runs on TARGET, and why."""
+    from edgec import ir as eir
+    from edgec.compiler import parse_pass_options, run_pipeline
+    from edgec.pipeline import PassContext
+
+    registry = _registry(ctx)
+    backend = registry.get_backend(target)
+    if not hasattr(backend, "check"):
+        raise OptionError(f"target {target!r} has no placement check")
+    options: dict[str, dict[str, Any]] = parse_pass_options(settings)
+    for key, values in (("run_on_cpu", run_on_cpu), ("run_on_bpu", run_on_bpu)):
+        if values:
+            options.setdefault("partition", {})[key] = ",".join(_split(values))
+    with _Status() as status:
+        loaded = eir.load_model(resolve_model(model, status))
+        pctx = PassContext(target=target, options=options, disabled=frozenset(_split(disable)), backend=backend)
+        pipeline = getattr(backend, "check_pipeline", backend.default_pipeline)
+        result = run_pipeline(loaded, pctx, pipeline, registry=registry, progress=status)
+    console.print(backend.check(result.model, pctx))
+
+
+@cli.command()
+@click.argument("model", required=False, default=DEFAULT_MODEL)
+@click.pass_context
+def inspect(ctx: click.Context, model: str) -> None:
+    """Summarise MODEL: inputs/outputs, op histogram, tensor ranks, parameters, MACs."""
+    from edgec import analysis
+    from edgec import ir as eir
+
+    with _Status() as status:
+        loaded = eir.infer_shapes(eir.load_model(resolve_model(model, status)))
+    io = Table(title="inputs and outputs")
+    for col in ("kind", "name", "dtype", "shape"):
+        io.add_column(col)
+    for kind, values in (("input", loaded.graph.inputs), ("output", loaded.graph.outputs)):
+        for v in values:
+            io.add_row(kind, v.name, str(v.dtype.name if v.dtype is not None else "?"), str(list(v.shape.dims) if v.shape else "?"))
+    console.print(io)
+    ops = Counter(node.op_type for node in loaded.graph.all_nodes())
+    hist = Table(title="operators")
+    hist.add_column("op")
+    hist.add_column("count", justify="right")
+    for op, n in ops.most_common():
+        hist.add_row(op, str(n))
+    console.print(hist)
+    ranks = Counter(len(v.shape) if v.shape is not None else "?" for node in loaded.graph for v in node.outputs)
+    console.print("tensor ranks: " + ", ".join(f"rank {r}: {n}" for r, n in sorted(ranks.items(), key=str)))
+    console.print(f"parameters: {analysis.param_count(loaded):,}")
+    console.print(f"MACs: {analysis.model_macs(loaded):,}")
+
+
+@cli.command()
+@click.argument("artifact", type=click.Path(path_type=Path))
+@click.option("--inputs", "inputs_file", type=click.Path(path_type=Path), help=".npz of inputs keyed by name [default: deterministic random].")
+@click.option("--save", type=click.Path(path_type=Path), help="Write the outputs to this .npz.")
+@click.pass_context
+def run(ctx: click.Context, artifact: Path, inputs_file: Path | None, save: Path | None) -> None:
+    """Run a compiled ARTIFACT once on its backend and summarise the outputs."""
+    from edgec.artifact import load_artifact
+
+    art = load_artifact(artifact)
+    exe = art.load_executable(ctx.obj["blocked"])
+    if inputs_file is not None:
+        inputs = load_npz(inputs_file)
+    else:
+        rng = np.random.default_rng(0)
+        inputs = {n: rng.standard_normal([max(d, 1) for d in s]).astype(np.float32) for n, s in exe.input_shapes().items()}
+    result = exe.run(inputs)
+    table = Table(title=f"{art.report.get('model', artifact.name)} on {art.backend_name}")
+    for col in ("output", "shape", "min", "max", "mean"):
+        table.add_column(col)
+    for name, value in result.outputs.items():
+        table.add_row(name, str(list(value.shape)), f"{value.min():.4g}", f"{value.max():.4g}", f"{value.mean():.4g}")
+    console.print(table)
+    console.print(f"host time: {result.host_seconds * 1e3:.2f} ms")
+    if result.predicted_latency_s is not None:
+        console.print(f"predicted latency on {art.backend_name}: {result.predicted_latency_s * 1e3:.2f} ms")
+    if save is not None:
+        np.savez(save, **result.outputs)
+
+
+def load_npz(path: Path) -> dict[str, np.ndarray]:
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            return {k: data[k] for k in data.files}
+    except (OSError, ValueError) as exc:
+        raise OptionError(f"cannot read {path}: {exc}") from None
+
+
+@cli.command()
+@click.pass_context
+def passes(ctx: click.Context) -> None:
+    """List the registered passes."""
+    registry = _registry(ctx)
+    table = Table()
+    for col in ("name", "kind", "package", "description"):
+        table.add_column(col)
+    for name, cls in sorted(registry.passes.items()):
+        table.add_row(name, cls.kind, registry.info[("pass", name)].distribution, cls.summary())
+    console.print(table)
+
+
+@cli.command()
+@click.pass_context
+def targets(ctx: click.Context) -> None:
+    """List the registered backends (compilation targets)."""
+    registry = _registry(ctx)
+    table = Table()
+    for col in ("name", "package", "pipeline", "description"):
+        table.add_column(col)
+    for name, cls in sorted(registry.backends.items()):
+        table.add_row(name, registry.info[("backend", name)].distribution, " > ".join(cls.default_pipeline), cls.description)
+    console.print(table)
+
+
+def main(argv: list[str] | None = None) -> None:
+    args = sys.argv[1:] if argv is None else argv
+    debug = "--debug" in args
+    try:
+        code = cli.main(args=args, prog_name="edgec", standalone_mode=False)
+    except click.exceptions.Exit as exc:
+        code = exc.exit_code
+    except click.exceptions.Abort:
+        err_console.print("edgec: aborted", highlight=False)
+        code = 1
+    except click.ClickException as exc:
+        _fail(exc.format_message())
+    except EdgecError as exc:
+        if debug:
+            raise
+        _fail(str(exc))
+    sys.exit(code if isinstance(code, int) else 0)
+
+
+def _fail(message: str) -> None:
+    one_line = " ".join(message.split())
+    print(f"edgec: error: {one_line}", file=sys.stderr)
+    sys.exit(2)
+
+
+if __name__ == "__main__":
+    main()

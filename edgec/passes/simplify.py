@@ -1,0 +1,125 @@
+"""simplify: constant folding and shape simplification with onnxsim."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+import onnx
+import onnx_ir as ir
+
+from edgec import ir as eir
+from edgec.errors import BudgetExceededError
+from edgec.pipeline import Diagnostic, Pass, PassContext, PassResult
+
+# Ops whose output size is set by a data input: folding them allocates that much.
+_SIZE_FROM_DATA = {"ConstantOfShape", "Expand", "Tile", "Range", "Resize", "Upsample", "Pad"}
+
+
+@dataclass(frozen=True)
+class SimplifyOptions:
+    constant_folding: bool = True
+    fuse_bn: bool = True
+
+
+class Simplify(Pass):
+    """Fold constants and simplify shapes with onnxsim, keeping outputs the same.
+
+    Before folding, every tensor's inferred size is checked against the byte budget,
+    so a model that asks for a huge constant (a ConstantOfShape of 2^44 floats) is an
+    error, not an out-of-memory.
+    """
+
+    name = "simplify"
+    kind = "transform"
+    Options = SimplifyOptions
+
+    def run(self, model: ir.Model, ctx: PassContext) -> PassResult:
+        import onnxsim
+
+        opts: SimplifyOptions = ctx.options_for(self)
+        proto = ir.to_proto(model)
+        inferred = onnx.shape_inference.infer_shapes(proto, strict_mode=False, data_prop=True)
+        _check_sizes(inferred, ctx.byte_budget)
+        nodes_before = _count_nodes(proto.graph)
+        diagnostics: list[Diagnostic] = []
+        try:
+            simplified, _ = onnxsim.simplify(
+                proto,
+                check_n=0,
+                skip_fuse_bn=not opts.fuse_bn,
+                skip_constant_folding=not opts.constant_folding,
+                tensor_size_threshold=f"{max(1, ctx.byte_budget // 2**20)}MB",
+            )
+        except Exception as exc:  # onnxsim rejects some valid models: keep the model as it was
+            diagnostics.append(Diagnostic("warning", f"onnxsim could not simplify the model: {exc}", self.name))
+            return PassResult(model, False, {"nodes_before": nodes_before, "nodes_after": nodes_before}, diagnostics)
+        _restore_io(proto, simplified)
+        nodes_after = _count_nodes(simplified.graph)
+        new_model = ir.serde.deserialize_model(simplified)
+        new_model = eir.infer_shapes(new_model)
+        stats = {"nodes_before": nodes_before, "nodes_after": nodes_after}
+        return PassResult(new_model, True, stats, diagnostics)
+
+
+def _count_nodes(graph: onnx.GraphProto) -> int:
+    return len(graph.node)
+
+
+def _check_sizes(proto: onnx.ModelProto, budget: int) -> None:
+    """Raise if any value with a known static shape would exceed the byte budget."""
+    producers = {out: node for node in proto.graph.node for out in node.output}
+    infos = list(proto.graph.value_info) + list(proto.graph.output)
+    for info in infos:
+        tensor_type = info.type.tensor_type
+        if not tensor_type.HasField("shape"):
+            continue
+        dims = [d.dim_value if d.HasField("dim_value") else None for d in tensor_type.shape.dim]
+        if any(d is None for d in dims):
+            continue
+        itemsize = _itemsize(tensor_type.elem_type)
+        nbytes = int(np.prod(dims, dtype=object)) * itemsize if dims else itemsize
+        if nbytes > budget:
+            node = producers.get(info.name)
+            who = f"node {node.name!r} ({node.op_type})" if node is not None else f"value {info.name!r}"
+            raise BudgetExceededError(
+                f"{who} would produce a tensor {info.name!r} of shape {dims} ({nbytes / 2**30:.3g} GiB), "
+                f"over the byte budget of {budget / 2**30:.3g} GiB"
+            )
+    # Shape inference may leave the output of a size-from-data op unshaped; check those constants too.
+    constants = {t.name: t for t in proto.graph.initializer}
+    for node in proto.graph.node:
+        if node.op_type == "Constant":
+            for attr in node.attribute:
+                if attr.name == "value":
+                    constants[node.output[0]] = attr.t
+    for node in proto.graph.node:
+        if node.op_type != "ConstantOfShape" or not node.input or node.input[0] not in constants:
+            continue
+        shape = onnx.numpy_helper.to_array(constants[node.input[0]]).astype(object)
+        nbytes = int(np.prod(shape)) * 4 if shape.size else 4
+        if nbytes > budget:
+            raise BudgetExceededError(
+                f"node {node.name!r} (ConstantOfShape) would allocate shape {list(shape)} "
+                f"({nbytes / 2**30:.3g} GiB), over the byte budget of {budget / 2**30:.3g} GiB"
+            )
+
+
+def _itemsize(elem_type: int) -> int:
+    try:
+        return np.dtype(onnx.helper.tensor_dtype_to_np_dtype(elem_type)).itemsize
+    except Exception:
+        return 1
+
+
+def _restore_io(original: onnx.ModelProto, simplified: onnx.ModelProto) -> None:
+    """onnxsim may drop unused inputs or rename nothing; keep the graph's I/O declared as before."""
+    names = [i.name for i in simplified.graph.input]
+    if names != [i.name for i in original.graph.input]:
+        kept = {i.name for i in simplified.graph.input}
+        missing = [i for i in original.graph.input if i.name not in kept]
+        simplified.graph.input.extend(missing)
+        order = {i.name: n for n, i in enumerate(original.graph.input)}
+        inputs = sorted(simplified.graph.input, key=lambda i: order.get(i.name, len(order)))
+        del simplified.graph.input[:]
+        simplified.graph.input.extend(inputs)

@@ -270,9 +270,12 @@ class PassManager:
                 for inst in self.instruments:
                     inst.after_pass(p, result, ctx)
             except EdgecError as exc:
-                if isinstance(exc, PassError):
-                    raise
-                raise PassError(p.name, already_run, exc) from exc
+                # A user-facing error keeps its class; its message gains the pass context.
+                if not isinstance(exc, PassError) and not getattr(exc, "pass_name", None):
+                    before = ", ".join(already_run) if already_run else "none"
+                    exc.pass_name = p.name
+                    exc.args = (f"pass {p.name!r} (after: {before}): {exc}",)
+                raise
             except Exception as exc:  # a bug in the pass: still name it
                 raise PassError(p.name, already_run, exc) from exc
             for diagnostic in result.diagnostics:

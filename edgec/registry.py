@@ -80,29 +80,26 @@ class Registry:
         self._discover("backend", BACKEND_GROUP, self.backends, _check_backend)
 
     def _discover(self, kind: str, group: str, table: dict[str, Any], check) -> None:
-        seen: dict[str, str] = {}
+        by_name: dict[str, dict[str, metadata.EntryPoint]] = {}
         for ep in metadata.entry_points(group=group):
+            if ep.name not in self.blocked:
+                # The same distribution visible twice on sys.path counts once.
+                by_name.setdefault(ep.name, {}).setdefault(f"{_distribution_name(ep)}:{ep.value}", ep)
+        for name, found in sorted(by_name.items()):
+            if len(found) > 1:
+                dists = " and by ".join(sorted({_distribution_name(ep) for ep in found.values()}))
+                raise PluginError(f"{kind} {name!r} is registered twice: by {dists}")
+            (ep,) = found.values()
             dist = _distribution_name(ep)
-            if ep.name in self.blocked:
-                continue
-            key = f"{dist}:{ep.value}"
-            if ep.name in seen:
-                if seen[ep.name] == key:  # the same distribution visible twice on sys.path
-                    continue
-                first = seen[ep.name].split(":")[0]
-                raise PluginError(f"{kind} {ep.name!r} is registered twice: by {first} and by {dist}")
-            seen[ep.name] = key
             try:
                 obj = ep.load()
             except Exception as exc:
-                raise PluginError(
-                    f"{kind} plugin {ep.name!r} from {dist} failed to load ({ep.value}): {exc}"
-                ) from exc
-            problem = check(obj, ep.name)
+                raise PluginError(f"{kind} plugin {name!r} from {dist} failed to load ({ep.value}): {exc}") from exc
+            problem = check(obj, name)
             if problem:
-                raise PluginError(f"{kind} plugin {ep.name!r} from {dist} is invalid: {problem}")
-            table[ep.name] = obj
-            self.info[(kind, ep.name)] = PluginInfo(ep.name, kind, dist, ep.value)
+                raise PluginError(f"{kind} plugin {name!r} from {dist} is invalid: {problem}")
+            table[name] = obj
+            self.info[(kind, name)] = PluginInfo(name, kind, dist, ep.value)
 
     def get_pass(self, name: str) -> Pass:
         if name not in self.passes:

@@ -1,0 +1,391 @@
+"""Clocks the control loop runs on, and where inference runs on each.
+
+Both clocks offer the same operations to :class:`~edgec.runtime.loop.ControlLoop`:
+``launch`` an inference (observe, then predict) in the background, ``poll`` / ``wait``
+for finished ones, ``communicate`` a command (t3), and ``end_step`` (t4: the execution
+window until the next step).
+
+* :class:`VirtualClock` is deterministic: the inference runs at once, but its result is
+  only visible once its modelled latency (t1 + t2) has passed on the virtual clock; a
+  simulator can follow the clock through ``on_advance``.
+* :class:`WallClock` runs inference on a worker thread and paces steps to absolute
+  deadlines, counting the ones it misses.
+"""
+
+from __future__ import annotations
+
+import heapq
+import math
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any, Protocol
+
+import numpy as np
+
+from edgec.errors import RuntimeConfigError
+
+__all__ = [
+    "Clock",
+    "Completed",
+    "Constant",
+    "LatencyModel",
+    "Normal",
+    "Predicted",
+    "Scripted",
+    "Uniform",
+    "VirtualClock",
+    "WallClock",
+]
+
+
+@dataclass
+class Completed:
+    """A finished inference job: its prediction, or the exception it raised."""
+
+    ticket: int
+    finished_at: float
+    t1: float  # observation
+    t2: float  # prediction
+    prediction: Any = None
+    error: BaseException | None = None
+
+
+Observe = Callable[[], Any]
+Predict = Callable[[Any], Any]
+
+
+class Clock(Protocol):
+    def start(self) -> None: ...
+    def begin_steps(self) -> None: ...
+    def now(self) -> float: ...
+    def launch(self, ticket: int, observe: Observe, predict: Predict) -> None: ...
+    def poll(self) -> list[Completed]: ...
+    def wait(self, until: float) -> list[Completed]: ...
+    def abandon(self, ticket: int) -> bool: ...
+    def communicate(self, send: Callable[[], None]) -> float: ...
+    def end_step(self) -> tuple[float, bool]: ...
+    def expected_delay_steps(self) -> int | None: ...
+    def close(self) -> None: ...
+
+
+# ----------------------------------------------------------------------------- latency
+
+
+class LatencyModel(Protocol):
+    """Seconds an inference takes on the virtual clock.
+
+    Called with the job's index (0 = warm-up), the clock's random generator and the
+    latency the policy itself predicted (an x5 Artifact's simulator figure, else None).
+    """
+
+    def __call__(self, index: int, rng: np.random.Generator, predicted_s: float | None) -> float: ...
+
+
+@dataclass(frozen=True)
+class Constant:
+    seconds: float
+
+    def __call__(self, index, rng, predicted_s):
+        return self.seconds
+
+    def expected(self) -> float:
+        return self.seconds
+
+
+@dataclass(frozen=True)
+class Normal:
+    """Gaussian latency, clipped below at ``minimum``."""
+
+    mean: float
+    std: float
+    minimum: float = 0.0
+
+    def __call__(self, index, rng, predicted_s):
+        return max(self.minimum, float(rng.normal(self.mean, self.std)))
+
+    def expected(self) -> float:
+        return self.mean
+
+
+@dataclass(frozen=True)
+class Uniform:
+    low: float
+    high: float
+
+    def __call__(self, index, rng, predicted_s):
+        return float(rng.uniform(self.low, self.high))
+
+    def expected(self) -> float:
+        return (self.low + self.high) / 2
+
+
+@dataclass(frozen=True)
+class Predicted:
+    """The latency the policy reports (an x5 Artifact's simulated board latency)."""
+
+    fallback: float = 0.0
+
+    def __call__(self, index, rng, predicted_s):
+        return self.fallback if predicted_s is None else predicted_s
+
+
+@dataclass(frozen=True)
+class Scripted:
+    """Given latencies per job index (e.g. one stall), ``default`` for the others."""
+
+    default: float
+    overrides: dict[int, float] = field(default_factory=dict)
+
+    def __call__(self, index, rng, predicted_s):
+        return self.overrides.get(index, self.default)
+
+    def expected(self) -> float:
+        return self.default
+
+
+def _as_model(value: LatencyModel | float) -> LatencyModel:
+    return Constant(float(value)) if isinstance(value, (int, float)) else value
+
+
+def _expected(model: LatencyModel) -> float | None:
+    expected = getattr(model, "expected", None)
+    return expected() if callable(expected) else None
+
+
+# ----------------------------------------------------------------------------- virtual
+
+
+class VirtualClock:
+    """Deterministic simulated time.
+
+    ``observe_s`` (t1) and ``predict_s`` (t2) are latency models (a number, or a
+    :class:`LatencyModel`); ``communicate_s`` (t3) and ``execute_s`` (t4) are the time
+    to send a command and to execute it. ``on_advance(dt)`` is called whenever time
+    passes, so a simulator steps its physics in lockstep (also during a blocking wait).
+    """
+
+    def __init__(
+        self,
+        predict_s: LatencyModel | float = 0.0,
+        observe_s: LatencyModel | float = 0.0,
+        communicate_s: float = 0.0,
+        execute_s: float = 0.04,
+        seed: int = 0,
+        on_advance: Callable[[float], None] | None = None,
+    ) -> None:
+        if execute_s + communicate_s <= 0:
+            raise RuntimeConfigError("a VirtualClock step must take time: execute_s + communicate_s > 0")
+        self.predict_s, self.observe_s = _as_model(predict_s), _as_model(observe_s)
+        self.communicate_s, self.execute_s = communicate_s, execute_s
+        self.seed, self.on_advance = seed, on_advance
+        self.start()
+
+    def start(self) -> None:
+        self._now, self._jobs, self._pending = 0.0, 0, []
+        self.rng = np.random.default_rng(self.seed)
+
+    def begin_steps(self) -> None:
+        pass
+
+    def now(self) -> float:
+        return self._now
+
+    @property
+    def period_s(self) -> float:
+        return self.communicate_s + self.execute_s
+
+    def _advance_to(self, t: float) -> None:
+        if t > self._now:
+            dt, self._now = t - self._now, t
+            if self.on_advance is not None:
+                self.on_advance(dt)
+
+    def launch(self, ticket: int, observe: Observe, predict: Predict) -> None:
+        index, self._jobs = self._jobs, self._jobs + 1
+        prediction, error = None, None
+        try:
+            prediction = predict(observe())
+        except Exception as exc:  # the loop reports it as a fault
+            error = exc
+        predicted = getattr(prediction, "predicted_latency_s", None)
+        t1 = self.observe_s(index, self.rng, None)
+        t2 = self.predict_s(index, self.rng, predicted)
+        done = Completed(ticket, self._now + t1 + t2, t1, t2, prediction, error)
+        heapq.heappush(self._pending, (done.finished_at, ticket, done))
+
+    def poll(self) -> list[Completed]:
+        out = []
+        while self._pending and self._pending[0][0] <= self._now:
+            out.append(heapq.heappop(self._pending)[2])
+        return out
+
+    def wait(self, until: float) -> list[Completed]:
+        if self._pending and self._pending[0][0] <= until:
+            self._advance_to(self._pending[0][0])
+        else:
+            self._advance_to(until)
+        return self.poll()
+
+    def abandon(self, ticket: int) -> bool:
+        return True  # virtual jobs never hold a worker
+
+    def communicate(self, send: Callable[[], None]) -> float:
+        self._advance_to(self._now + self.communicate_s)
+        send()
+        return self.communicate_s
+
+    def end_step(self) -> tuple[float, bool]:
+        self._advance_to(self._now + self.execute_s)
+        return self.execute_s, False
+
+    def expected_delay_steps(self) -> int | None:
+        t1, t2 = _expected(self.observe_s), _expected(self.predict_s)
+        if t1 is None or t2 is None:
+            return None
+        return math.ceil((t1 + t2) / self.period_s - 1e-9)
+
+    def close(self) -> None:
+        pass
+
+
+# ----------------------------------------------------------------------------- wall
+
+
+class _Worker(threading.Thread):
+    """Runs inference jobs one at a time; a retired worker exits after its job."""
+
+    def __init__(self, results: queue.Queue) -> None:
+        super().__init__(name="edgec-inference", daemon=True)
+        self.jobs: queue.Queue = queue.Queue()
+        self.results = results
+        self.busy_with: int | None = None
+        self.retired = False
+
+    def run(self) -> None:
+        while True:
+            job = self.jobs.get()
+            if job is None:
+                return
+            ticket, observe, predict = job
+            self.busy_with = ticket
+            t0 = time.perf_counter()
+            t1 = t2 = 0.0
+            try:
+                obs = observe()
+                t1 = time.perf_counter() - t0
+                prediction = predict(obs)
+                t2 = time.perf_counter() - t0 - t1
+                done = Completed(ticket, time.perf_counter(), t1, t2, prediction)
+            except Exception as exc:  # the loop reports it as a fault
+                done = Completed(ticket, time.perf_counter(), t1, time.perf_counter() - t0 - t1,
+                                 error=exc)
+            self.busy_with = None
+            self.results.put(done)
+            if self.retired:
+                return
+
+
+class WallClock:
+    """Real time: a worker thread for inference, absolute step deadlines.
+
+    Step ``n`` ends at ``t0 + (n + 1) * period_s`` (``t0`` when the steps begin), so
+    timing errors do not accumulate; a step that ends after its deadline counts as an
+    overrun and the next deadline moves to the next slot on the grid. The last
+    ``spin_s`` before a deadline is busy-waited for precision. A stalled job is left
+    to finish on its thread while a fresh worker takes new jobs (at most
+    ``max_stalled`` such threads).
+    """
+
+    def __init__(
+        self,
+        period_s: float,
+        spin_s: float = 0.0005,
+        max_stalled: int = 2,
+        expected_latency_s: float | None = None,
+    ) -> None:
+        if period_s <= 0:
+            raise RuntimeConfigError(f"WallClock period_s must be > 0, got {period_s}")
+        self.period_s, self.spin_s, self.max_stalled = period_s, spin_s, max_stalled
+        self.expected_latency_s = expected_latency_s
+        self._worker: _Worker | None = None
+
+    def start(self) -> None:
+        self.close()
+        self._results: queue.Queue = queue.Queue()
+        self._stalled: list[_Worker] = []
+        self._worker = _Worker(self._results)
+        self._worker.start()
+        self._deadline = time.perf_counter() + self.period_s
+
+    def begin_steps(self) -> None:
+        self._deadline = time.perf_counter() + self.period_s
+
+    def now(self) -> float:
+        return time.perf_counter()
+
+    def launch(self, ticket: int, observe: Observe, predict: Predict) -> None:
+        assert self._worker is not None, "WallClock.start() not called"
+        self._worker.jobs.put((ticket, observe, predict))
+
+    def poll(self) -> list[Completed]:
+        out = []
+        while True:
+            try:
+                out.append(self._results.get_nowait())
+            except queue.Empty:
+                return out
+
+    def wait(self, until: float) -> list[Completed]:
+        remaining = until - time.perf_counter()
+        try:
+            first = self._results.get(timeout=max(remaining, 0.0)) if remaining > 0 else None
+        except queue.Empty:
+            first = None
+        return ([first] if first is not None else []) + self.poll()
+
+    def abandon(self, ticket: int) -> bool:
+        """Leave a stalled job on its thread; return whether new jobs can run."""
+        worker = self._worker
+        if worker is None or worker.busy_with != ticket:
+            return True
+        self._stalled = [w for w in self._stalled if w.is_alive()]
+        if len(self._stalled) >= self.max_stalled:
+            return False
+        worker.retired = True
+        worker.jobs.put(None)
+        self._stalled.append(worker)
+        self._worker = _Worker(self._results)
+        self._worker.start()
+        return True
+
+    def communicate(self, send: Callable[[], None]) -> float:
+        t0 = time.perf_counter()
+        send()
+        return time.perf_counter() - t0
+
+    def end_step(self) -> tuple[float, bool]:
+        t0 = time.perf_counter()
+        overrun = t0 > self._deadline
+        if overrun:  # skip to the next slot of the grid instead of bursting
+            missed = math.floor((t0 - self._deadline) / self.period_s) + 1
+            self._deadline += missed * self.period_s
+        coarse = self._deadline - self.spin_s - time.perf_counter()
+        if coarse > 0:
+            time.sleep(coarse)
+        while time.perf_counter() < self._deadline:
+            pass
+        self._deadline += self.period_s
+        return time.perf_counter() - t0, overrun
+
+    def expected_delay_steps(self) -> int | None:
+        if self.expected_latency_s is None:
+            return None
+        return math.ceil(self.expected_latency_s / self.period_s - 1e-9)
+
+    def close(self) -> None:
+        if self._worker is not None:
+            self._worker.jobs.put(None)
+            self._worker = None

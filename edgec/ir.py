@@ -11,6 +11,7 @@ from __future__ import annotations
 
 import contextlib
 import math
+import mmap
 import ntpath
 import os
 import posixpath
@@ -143,40 +144,47 @@ def _read_model_proto(
 ) -> tuple[onnx.ModelProto, str | None, str]:
     """Parse the ModelProto without external data; return it, its directory and a label."""
     if isinstance(source, (bytes, bytearray, memoryview)):
-        data, base_dir, label = bytes(source) if not isinstance(source, bytes) else source, None, _BYTES_LABEL
-        if len(data) > byte_budget:
+        label = _BYTES_LABEL
+        if len(source) > byte_budget:
             raise BudgetExceededError(
-                f"{label}: {len(data)} bytes of model exceed the byte budget of {byte_budget}"
+                f"{label}: {len(source)} bytes of model exceed the byte budget of {byte_budget}"
             )
+        proto = _parse_model_proto(source, label)
+        base_dir = None
     else:
         path = Path(source)
         label = str(path)
         try:
-            info = path.stat()
+            with open(path, "rb") as file:
+                info = os.fstat(file.fileno())
+                if not stat.S_ISREG(info.st_mode):
+                    raise ModelLoadError(f"{label}: not a regular file")
+                if info.st_size > byte_budget:
+                    raise BudgetExceededError(
+                        f"{label}: the file's {info.st_size} bytes exceed the byte budget of {byte_budget}"
+                    )
+                if info.st_size == 0:
+                    raise ModelLoadError(f"{label}: the file is empty")
+                # Parsing from a read-only map skips a copy of the whole file in memory.
+                with mmap.mmap(file.fileno(), 0, access=mmap.ACCESS_READ) as mapped, memoryview(mapped) as view:
+                    proto = _parse_model_proto(view, label)
         except OSError as error:
-            raise ModelLoadError(f"{label}: cannot read the model file: {error.strerror}") from None
-        if not stat.S_ISREG(info.st_mode):
-            raise ModelLoadError(f"{label}: not a regular file")
-        if info.st_size > byte_budget:
-            raise BudgetExceededError(
-                f"{label}: the file's {info.st_size} bytes exceed the byte budget of {byte_budget}"
-            )
-        try:
-            data = path.read_bytes()
-        except OSError as error:
-            raise ModelLoadError(f"{label}: cannot read the model file: {error.strerror}") from None
+            raise ModelLoadError(f"{label}: cannot read the model file: {error.strerror or error}") from None
         base_dir = os.path.dirname(os.path.abspath(path))
-    proto = onnx.ModelProto()
-    try:
-        proto.ParseFromString(data)
-    except (DecodeError, ValueError, RuntimeError) as error:
-        raise ModelLoadError(f"{label}: not an ONNX model or truncated ({error})") from None
-    del data
     if not proto.HasField("graph") or proto.ir_version <= 0:
         raise ModelLoadError(f"{label}: not an ONNX model (no graph or no ir_version)")
     if proto.ir_version >= 3 and not proto.opset_import:
         raise ModelLoadError(f"{label}: the model declares no opset_import (truncated file?)")
     return proto, base_dir, label
+
+
+def _parse_model_proto(data: bytes | bytearray | memoryview, label: str) -> onnx.ModelProto:
+    proto = onnx.ModelProto()
+    try:
+        proto.ParseFromString(data)
+    except (DecodeError, ValueError, RuntimeError, TypeError) as error:
+        raise ModelLoadError(f"{label}: not an ONNX model or truncated ({error})") from None
+    return proto
 
 
 def _tensor_protos(proto: onnx.ModelProto) -> Iterator[tuple[str, onnx.TensorProto]]:
@@ -523,7 +531,7 @@ def _all_nodes(model: ir.Model) -> Iterator[ir.Node]:
 
 
 def _in_memory(tensor: ir.TensorProtocol) -> ir.TensorProtocol:
-    if not isinstance(tensor, ir.ExternalTensor):
+    if not isinstance(tensor, ir.ExternalTensor) or tensor.location == _SUPPLIED_LOCATION:
         return tensor
     # numpy() maps the file; serialization then copies each tensor once into the proto.
     return ir.Tensor(tensor.numpy(), dtype=tensor.dtype, name=tensor.name, doc_string=tensor.doc_string)
@@ -576,7 +584,12 @@ def model_to_bytes(model: ir.Model) -> bytes:
 
     Raises ``ModelLoadError`` when the model is too large for one protobuf (2 GiB).
     """
-    total = sum(t.nbytes for t in _ir_tensors(model) if t.dtype != ir.DataType.STRING)
+    total = sum(
+        t.nbytes
+        for t in _ir_tensors(model)
+        if t.dtype != ir.DataType.STRING
+        and not (isinstance(t, ir.ExternalTensor) and t.location == _SUPPLIED_LOCATION)
+    )
     if total >= _PROTOBUF_SAFE_LIMIT:
         raise ModelLoadError(
             f"the model's {total} tensor bytes do not fit in one protobuf (2 GiB); "
@@ -654,16 +667,70 @@ def ort_session(
         options.intra_op_num_threads = threads
     providers = ["CPUExecutionProvider"]
     if isinstance(model, ir.Model):
-        if _initializer_nbytes(model) < _PROTOBUF_SAFE_LIMIT // 2:
-            return _create_session(model_to_bytes(model), options, providers, "the model")
-        with tempfile.TemporaryDirectory(prefix="edgec-ort-") as temp_dir:
-            saved = save_model(model, Path(temp_dir) / "model.onnx", external_data_threshold=0)
-            # onnxruntime has read (or mapped) the data by the time the session exists.
-            return _create_session(str(saved), options, providers, "the model")
+        return _session_from_ir(model, options, providers)
     proto, base_dir, label = _read_model_proto(model, DEFAULT_BYTE_BUDGET)
     _check_tensors(proto, base_dir, label, DEFAULT_BYTE_BUDGET)
     del proto
     return _create_session(os.fspath(model), options, providers, label)
+
+
+# Main-graph initializers at least this large are handed to onnxruntime as arrays
+# instead of being serialized into the ModelProto (which costs two full copies).
+_SUPPLIED_INITIALIZER_MIN_BYTES = 1 << 20
+_SUPPLIED_LOCATION = "__edgec_supplied_by_name__"
+
+
+def _session_from_ir(
+    model: ir.Model, options: ort.SessionOptions, providers: list[str]
+) -> ort.InferenceSession:
+    """A session on an IR model; large initializers are passed as numpy arrays
+    (memory-mapped ones stay mapped) through ``add_external_initializers``."""
+    supplied: list[tuple[ir.Value, ir.TensorProtocol, np.ndarray]] = []
+    for value in model.graph.initializers.values():
+        tensor = value.const_value
+        if (
+            tensor is None
+            or tensor.nbytes < _SUPPLIED_INITIALIZER_MIN_BYTES
+            or tensor.dtype.bitwidth not in (8, 16, 32, 64)
+            or tensor.dtype not in _ORT_ARRAY_TYPES
+        ):
+            continue
+        supplied.append((value, tensor, tensor.numpy()))
+    try:
+        for value, tensor, _ in supplied:
+            value.const_value = ir.ExternalTensor(
+                _SUPPLIED_LOCATION, offset=None, length=None, dtype=tensor.dtype, shape=tensor.shape, name=tensor.name
+            )
+        data = model_to_bytes(model)
+    finally:
+        for value, tensor, _ in supplied:
+            value.const_value = tensor
+    if supplied:
+        arrays = [np.ascontiguousarray(array) for _, _, array in supplied]
+        ort_values = [ort.OrtValue.ortvalue_from_numpy(array) for array in arrays]
+        options.add_external_initializers([v.name for v, _, _ in supplied], ort_values)
+    session = _create_session(data, options, providers, "the model")
+    # onnxruntime may use the arrays' memory directly: keep them alive with the session.
+    session._edgec_supplied_initializers = (arrays, ort_values) if supplied else ()  # type: ignore[attr-defined]
+    return session
+
+
+_ORT_ARRAY_TYPES = frozenset(
+    {
+        ir.DataType.FLOAT,
+        ir.DataType.DOUBLE,
+        ir.DataType.FLOAT16,
+        ir.DataType.INT8,
+        ir.DataType.INT16,
+        ir.DataType.INT32,
+        ir.DataType.INT64,
+        ir.DataType.UINT8,
+        ir.DataType.UINT16,
+        ir.DataType.UINT32,
+        ir.DataType.UINT64,
+        ir.DataType.BOOL,
+    }
+)
 
 
 def _create_session(

@@ -362,11 +362,9 @@ def test_subgraph_using_outer_value_defined_later() -> None:
         eir.load_model(proto.SerializeToString())
 
 
-def test_subgraph_shadowing_outer_name() -> None:
-    proto = make_proto(SUBGRAPH_MODEL.replace("a = Neg(t)", "a = Neg(t)").replace("(float[2] a) { a", "(float[2] t2) { t2"))
-    eir.load_model(proto.SerializeToString())
+def test_subgraph_redefining_outer_name() -> None:
     shadow = make_proto(SUBGRAPH_MODEL.replace("(float[2] b) { b = Abs(x) }", "(float[2] t) { t = Abs(x) }"))
-    with pytest.raises(GraphStructureError, match="'t' is defined twice"):
+    with pytest.raises(GraphStructureError, match=r"'t' is defined twice.*\(Relu\).*\(Abs\) in graph 'else_g'"):
         eir.load_model(shadow.SerializeToString())
 
 
@@ -503,6 +501,19 @@ def test_compare_outputs_edge_cases() -> None:
         eir.compare_outputs({"a": np.zeros(3)}, {"a": np.zeros(4)})
     with pytest.raises(VerificationError, match="no output 'a'"):
         eir.compare_outputs({"a": np.zeros(3)}, {})
+
+
+def test_session_with_large_initializers_passed_as_arrays(tmp_path: Path) -> None:
+    """Initializers of 1 MiB and more reach onnxruntime as arrays, not through the proto."""
+    proto = big_weight_proto(rows=512)  # W: 1 MiB
+    path = save_external(proto, tmp_path)
+    model = eir.load_model(path)
+    inputs = eir.random_inputs(model)
+    expected = eir.run_model(eir.ort_session(path), inputs)["y"]
+    np.testing.assert_array_equal(eir.run_model(model, inputs)["y"], expected)
+    weight = model.graph.initializers["W"].const_value
+    assert isinstance(weight, ir.ExternalTensor) and weight.location == "weights.data"
+    assert len(eir.model_to_bytes(model)) > 512 * 512 * 4
 
 
 def test_ort_session_options() -> None:

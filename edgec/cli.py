@@ -231,10 +231,12 @@ def inspect(ctx: click.Context, model: str) -> None:
 @click.argument("artifact", type=click.Path(path_type=Path))
 @click.option("--inputs", "inputs_file", type=click.Path(path_type=Path), help=".npz of inputs keyed by name [default: deterministic random].")
 @click.option("--save", type=click.Path(path_type=Path), help="Write the outputs to this .npz.")
+@click.option("--runs", type=click.IntRange(0), default=0, help="Also measure the host latency over this many runs.")
 @click.pass_context
-def run(ctx: click.Context, artifact: Path, inputs_file: Path | None, save: Path | None) -> None:
-    """Run a compiled ARTIFACT once on its backend and summarise the outputs."""
+def run(ctx: click.Context, artifact: Path, inputs_file: Path | None, save: Path | None, runs: int) -> None:
+    """Run a compiled ARTIFACT on its backend and summarise the outputs."""
     from edgec.artifact import load_artifact
+    from edgec.backends.base import measure_latency
 
     art = load_artifact(artifact)
     exe = art.load_executable(ctx.obj["blocked"])
@@ -251,6 +253,10 @@ def run(ctx: click.Context, artifact: Path, inputs_file: Path | None, save: Path
         table.add_row(name, str(list(value.shape)), f"{value.min():.4g}", f"{value.max():.4g}", f"{value.mean():.4g}")
     console.print(table)
     console.print(f"host time: {result.host_seconds * 1e3:.2f} ms")
+    if runs:
+        latency = measure_latency(exe, inputs, runs=runs)
+        console.print(f"host latency over {latency['runs']} runs: median {latency['median_ms']:.2f} ms, "
+                      f"min {latency['min_ms']:.2f} ms")
     if result.predicted_latency_s is not None:
         console.print(f"predicted latency on {art.backend_name}: {result.predicted_latency_s * 1e3:.2f} ms")
     if save is not None:

@@ -58,3 +58,10 @@ class Backend(Protocol):
     ) -> CompileReport: ...
 
     def load(self, artifact: Artifact) -> Executable: ...
+
+
+def measure_latency(executable, inputs: dict[str, np.ndarray], *, runs: int = 5) -> dict:
+    """Host latency of an executable: one warm-up run, then the median of ``runs`` runs."""
+    executable.run(inputs)
+    times = [executable.run(inputs).host_seconds for _ in range(max(1, runs))]
+    return {"median_ms": float(np.median(times) * 1e3), "min_ms": float(np.min(times) * 1e3), "runs": len(times)}

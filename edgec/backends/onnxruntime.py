@@ -39,22 +39,6 @@ def check_inputs(inputs: dict[str, np.ndarray], expected: dict[str, tuple[int, .
             raise BackendError(f"input {name!r} has shape {list(got)}, the model expects {list(shape)}")
 
 
-def measure_latency(session, inputs: dict[str, np.ndarray], *, runs: int = 5, budget_s: float = 3.0) -> dict:
-    """Median host latency of ``session`` over a few runs after one warm-up."""
-    session.run(None, inputs)
-    times: list[float] = []
-    deadline = time.perf_counter() + budget_s
-    while len(times) < runs and (not times or time.perf_counter() < deadline):
-        start = time.perf_counter()
-        session.run(None, inputs)
-        times.append(time.perf_counter() - start)
-    return {
-        "median_ms": float(np.median(times) * 1e3),
-        "min_ms": float(np.min(times) * 1e3),
-        "runs": len(times),
-    }
-
-
 class OnnxRuntimeExecutable:
     """An artifact loaded in onnxruntime on this machine."""
 
@@ -86,19 +70,14 @@ class OnnxRuntimeBackend:
 
     def compile(self, model: ir.Model, ctx: PassContext, pipeline: PipelineResult, out_dir: Path) -> CompileReport:
         eir.save_model(model, out_dir / "model.onnx")
-        session = eir.ort_session(out_dir / "model.onnx")
-        host = measure_latency(session, eir.random_inputs(session, seed=0))
         write_program(out_dir, self.name, inputs=value_shapes(model.graph.inputs), outputs=value_shapes(model.graph.outputs))
         return CompileReport(
             target=self.name,
             model=ctx.analyses.get("model_name", model.graph.name or "model"),
-            latency_ms=host["median_ms"],
-            fps=1e3 / host["median_ms"] if host["median_ms"] > 0 else None,
             passes=pipeline.records,
             inputs=value_shapes(model.graph.inputs),
             outputs=value_shapes(model.graph.outputs),
-            host=host,
-            notes=["latency measured on this machine with onnxruntime (CPU), median after one warm-up run"],
+            notes=["the host latency is measured when the artifact runs: `edgec run OUT --runs 10`"],
             diagnostics=pipeline.diagnostics,
         )
 

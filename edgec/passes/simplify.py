@@ -8,7 +8,6 @@ import numpy as np
 import onnx
 import onnx_ir as ir
 
-from edgec import ir as eir
 from edgec.errors import BudgetExceededError
 from edgec.pipeline import Diagnostic, Pass, PassContext, PassResult
 
@@ -39,8 +38,9 @@ class Simplify(Pass):
 
         opts: SimplifyOptions = ctx.options_for(self)
         proto = ir.to_proto(model)
-        inferred = onnx.shape_inference.infer_shapes(proto, strict_mode=False, data_prop=True)
+        inferred = onnx.shape_inference.infer_shapes(_skeleton(proto), strict_mode=False, data_prop=True)
         _check_sizes(inferred, ctx.byte_budget)
+        del inferred
         nodes_before = _count_nodes(proto.graph)
         diagnostics: list[Diagnostic] = []
         try:
@@ -56,10 +56,27 @@ class Simplify(Pass):
             return PassResult(model, False, {"nodes_before": nodes_before, "nodes_after": nodes_before}, diagnostics)
         _restore_io(proto, simplified)
         nodes_after = _count_nodes(simplified.graph)
-        new_model = ir.serde.deserialize_model(simplified)
-        new_model = eir.infer_shapes(new_model)
+        new_model = ir.serde.deserialize_model(simplified)  # onnxsim leaves the inferred shapes in value_info
         stats = {"nodes_before": nodes_before, "nodes_after": nodes_after}
         return PassResult(new_model, True, stats, diagnostics)
+
+
+def _skeleton(proto: onnx.ModelProto, keep_bytes: int = 4096) -> onnx.ModelProto:
+    """The model without the data of its large initializers: enough for shape inference, cheap to copy."""
+    skeleton = onnx.ModelProto()
+    skeleton.ir_version = proto.ir_version
+    skeleton.opset_import.extend(proto.opset_import)
+    skeleton.functions.extend(proto.functions)
+    graph, source = skeleton.graph, proto.graph
+    graph.name = source.name
+    for field_name in ("node", "input", "output", "value_info"):
+        getattr(graph, field_name).extend(getattr(source, field_name))
+    for tensor in source.initializer:
+        if tensor.ByteSize() <= keep_bytes:
+            graph.initializer.append(tensor)
+        else:
+            graph.initializer.add(name=tensor.name, data_type=tensor.data_type, dims=tensor.dims)
+    return skeleton
 
 
 def _count_nodes(graph: onnx.GraphProto) -> int:

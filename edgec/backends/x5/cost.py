@@ -1,0 +1,572 @@
+"""The X5 cost model: cycles per BPU op, seconds per CPU op, transfer and quantize costs.
+
+Every constant comes from ``hardware.json`` (documented there and in
+docs/x5-cost-model.md). The model, per inference:
+
+- **BPU op**: ``max(compute cycles, DDR cycles) + fixed overhead``. Compute cycles of a
+  MAC op are ``MACs / (peak MACs/cycle[dtype] x utilisation)``, where utilisation is a
+  base efficiency times the fraction of the MAC array's reduction and output lanes the
+  op fills (the reduction runs over input channels per group x kernel taps, so a
+  depthwise 3x3 fills 9 of them: far less efficient). Other ops process ``elements/cycle[class]`` (vector unit).
+  DDR bytes are the weights (always read) plus every activation too large to stay in the
+  on-chip buffer (written by its producer, read by its consumers). Activation functions
+  right after a MAC op (Relu, Clip, the SiLU Mul ...) are fused into it.
+- **CPU op** (fp32 on the A55s): ``max(FLOPs / rate, bytes / memory bandwidth) +
+  dispatch overhead``; dense ops at the SGEMM rate, the rest at the vector rate.
+- **Transfer** (a value crossing CPU<->BPU): ``sync latency + layout conversion``,
+  the conversion (quantize + pad to the BPU's aligned layout, or the reverse) being
+  ``max(elements / conversion rate, bytes / CPU memory bandwidth)``.
+- **Per inference**: the CPU quantizes the model inputs the BPU reads and dequantizes
+  the outputs it writes (costed as conversions), plus a fixed runtime call overhead.
+
+Execution is sequential (one inference, the segments depend on each other), so the
+latency is the sum of everything above, laid out on a timeline for the trace.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Iterable, Mapping
+from dataclasses import dataclass, field
+from functools import lru_cache
+from pathlib import Path
+from typing import Any
+
+import onnx_ir as ir
+
+from edgec.analysis import node_macs, num_elements, static_shape
+
+HARDWARE_FILE = Path(__file__).with_name("hardware.json")
+
+# op classes -----------------------------------------------------------------------------
+FREE_OPS = frozenset({
+    "Reshape", "Flatten", "Squeeze", "Unsqueeze", "Identity", "Constant", "Shape", "Dropout",
+    "Size", "ConstantOfShape", "Cast", "CastLike",
+})
+ACTIVATION_OPS = frozenset({
+    "Relu", "LeakyRelu", "PRelu", "Clip", "Sigmoid", "HardSigmoid", "HardSwish", "Tanh", "Elu",
+    "Selu", "Gelu", "Softplus", "Mish", "Swish",
+})
+ELEMENTWISE_OPS = ACTIVATION_OPS | frozenset({
+    "Add", "Sub", "Mul", "Div", "Pow", "Sqrt", "Reciprocal", "Exp", "Log", "Abs", "Neg", "Max",
+    "Min", "Sum", "Mean", "Erf", "Where", "Equal", "Less", "Greater", "Not", "And", "Or", "Sin",
+    "Cos", "Floor", "Ceil", "Round", "Sign", "BatchNormalization", "InstanceNormalization",
+})
+NORMALIZE_OPS = frozenset({
+    "Softmax", "LogSoftmax", "LayerNormalization", "GroupNormalization", "ReduceMean", "ReduceSum",
+    "ReduceMax", "ReduceMin", "ReduceL2", "ReduceProd", "ArgMax", "ArgMin", "TopK",
+    "LpNormalization", "SimplifiedLayerNormalization",
+})
+POOL_OPS = frozenset({"MaxPool", "AveragePool", "GlobalAveragePool", "GlobalMaxPool", "LpPool"})
+DATA_OPS = frozenset({
+    "Concat", "Split", "Slice", "Transpose", "Gather", "GatherElements", "GatherND", "Resize",
+    "Upsample", "Pad", "Tile", "Expand", "DepthToSpace", "SpaceToDepth", "ScatterND",
+    "ScatterElements", "Range", "NonZero", "Trilu",
+})
+MAC_CLASSES = ("conv", "depthwise", "matmul")
+
+
+def op_class(node: ir.Node) -> str:
+    """The cost class of a node: conv, depthwise, matmul, elementwise, normalize, pool,
+    data, free, or other (costed like normalize)."""
+    op = node.op_type
+    if op in ("Conv", "ConvTranspose", "ConvInteger", "QLinearConv"):
+        group = node.attributes.get("group")
+        return "depthwise" if group is not None and group.as_int() > 1 else "conv"
+    if op in ("Gemm", "MatMul", "MatMulInteger", "QLinearMatMul", "Einsum", "LSTM", "GRU", "RNN"):
+        weights = [v for v in node.inputs[:2] if v is not None]
+        if op in ("MatMul", "Einsum") and all(v.const_value is None for v in weights):
+            return "matmul"  # activation x activation (attention): no resident weights
+        return "conv"  # a Gemm / MatMul with a weight is a 1x1 conv on the BPU
+    if op in FREE_OPS:
+        return "free"
+    if op in ELEMENTWISE_OPS:
+        return "elementwise"
+    if op in NORMALIZE_OPS:
+        return "normalize"
+    if op in POOL_OPS:
+        return "pool"
+    if op in DATA_OPS:
+        return "data"
+    return "other"
+
+
+# hardware -------------------------------------------------------------------------------
+@dataclass(frozen=True)
+class Hardware:
+    """The constants of hardware.json (keys without their ``_doc``)."""
+
+    data: Mapping[str, Any]
+
+    def __getitem__(self, key: str) -> Any:
+        return self.data[key]
+
+    @property
+    def bpu_hz(self) -> float:
+        return float(self.data["bpu_clock_hz"])
+
+    def bpu_bytes(self, dtype: str) -> int:
+        return int(self.data["bpu_dtype_bytes"][dtype])
+
+    def with_overrides(self, **overrides: Any) -> Hardware:
+        data = dict(self.data)
+        data.update(overrides)
+        return Hardware(data)
+
+
+def _strip_docs(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _strip_docs(v) for k, v in value.items() if not k.startswith("_")}
+    return value
+
+
+@lru_cache(maxsize=4)
+def _load(path: str) -> Hardware:
+    return Hardware(_strip_docs(json.loads(Path(path).read_text())))
+
+
+def load_hardware(path: str | Path | None = None) -> Hardware:
+    """The hardware constants (``hardware.json`` beside this file unless ``path``)."""
+    return _load(str(path or HARDWARE_FILE))
+
+
+# results --------------------------------------------------------------------------------
+@dataclass
+class OpCost:
+    """The cost of one node on its unit. ``cycles`` are BPU cycles (BPU ops) or A55 cycles
+    (CPU ops); ``seconds`` is what the timeline uses."""
+
+    name: str
+    op_type: str
+    unit: str
+    op_class: str
+    macs: int
+    cycles: float
+    seconds: float
+    compute_s: float
+    memory_s: float
+    bytes_moved: int
+    utilisation: float
+    bound: str  # compute, memory, overhead, fused, free
+    segment: int | None = None
+    fused_into: str | None = None
+
+
+@dataclass
+class TransferCost:
+    """A value crossing between the CPU and the BPU (or entering/leaving the model)."""
+
+    value: str
+    direction: str  # "cpu->bpu", "bpu->cpu"
+    elements: int
+    nbytes: int
+    seconds: float
+    sync_s: float
+    convert_s: float
+    src_segment: int | None = None
+    dst_segment: int | None = None
+    kind: str = "transfer"  # "transfer", "quantize" (model input), "dequantize" (model output)
+
+
+@dataclass
+class TimelineEvent:
+    lane: str  # "bpu", "cpu", "transfer", "quantize", "runtime"
+    name: str
+    start_s: float
+    seconds: float
+    args: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Estimate:
+    """Everything the simulator predicts for one inference."""
+
+    ops: list[OpCost]
+    transfers: list[TransferCost]
+    io: list[TransferCost]
+    overhead_s: float
+    timeline: list[TimelineEvent]
+    dtype: str
+    subgraphs: dict[str, int]
+
+    @property
+    def latency_s(self) -> float:
+        return sum(e.seconds for e in self.timeline)
+
+    def ops_on(self, unit: str) -> list[OpCost]:
+        return [o for o in self.ops if o.unit == unit]
+
+    @property
+    def bpu_s(self) -> float:
+        return sum(o.seconds for o in self.ops_on("bpu"))
+
+    @property
+    def cpu_s(self) -> float:
+        return sum(o.seconds for o in self.ops_on("cpu"))
+
+    @property
+    def transfer_s(self) -> float:
+        return sum(t.seconds for t in self.transfers)
+
+    @property
+    def quantize_s(self) -> float:
+        return sum(t.seconds for t in self.io)
+
+    @property
+    def bpu_cycles(self) -> int:
+        return int(round(sum(o.cycles for o in self.ops_on("bpu"))))
+
+    @property
+    def bpu_macs(self) -> int:
+        return sum(o.macs for o in self.ops_on("bpu"))
+
+    @property
+    def ddr_bytes(self) -> int:
+        """Bytes the BPU ops move to and from DDR, plus what transfers and the input and
+        output conversions move."""
+        return (sum(o.bytes_moved for o in self.ops_on("bpu"))
+                + sum(t.nbytes for t in self.transfers) + sum(t.nbytes for t in self.io))
+
+    def breakdown_ms(self) -> dict[str, float]:
+        return {
+            "bpu": self.bpu_s * 1e3,
+            "cpu": self.cpu_s * 1e3,
+            "transfers": self.transfer_s * 1e3,
+            "quantize": self.quantize_s * 1e3,
+            "runtime": self.overhead_s * 1e3,
+        }
+
+
+# the model ------------------------------------------------------------------------------
+def _weight_elements(node: ir.Node) -> int:
+    total = 0
+    for v in node.inputs:
+        if v is not None and v.const_value is not None:
+            n = num_elements(v)
+            total += n or 0
+    return total
+
+
+def _activation_inputs(node: ir.Node) -> list[ir.Value]:
+    return [v for v in node.inputs if v is not None and v.const_value is None]
+
+
+def _elements(values: Iterable[ir.Value | None]) -> int:
+    return sum((num_elements(v) or 0) for v in values if v is not None)
+
+
+def _lane_fill(channels: int, lanes: int) -> float:
+    if channels <= 0:
+        return 1.0
+    return channels / (math.ceil(channels / lanes) * lanes)
+
+
+def _mac_shape(node: ir.Node) -> tuple[int, int]:
+    """(reduction channels, output channels) the MAC array sees for a MAC op."""
+    op = node.op_type
+    if op in ("Conv", "ConvInteger", "QLinearConv", "ConvTranspose"):
+        w = static_shape(node.inputs[3 if op == "QLinearConv" else 1])
+        if w is None or len(w) < 2:
+            return (0, 0)
+        taps = math.prod(w[2:])  # the array reduces over input channels x kernel taps
+        if op == "ConvTranspose":
+            return (w[0] * taps, w[1])
+        return (w[1] * taps, w[0])
+    a, b = static_shape(node.inputs[0]), static_shape(node.inputs[1] if len(node.inputs) > 1 else None)
+    out = static_shape(node.outputs[0])
+    if a is None or out is None or not a or not out:
+        return (0, 0)
+    if op == "Gemm":
+        t = node.attributes.get("transA")
+        k = a[0] if t is not None and t.as_int() else a[-1]
+        return (k, out[-1])
+    return (a[-1], out[-1])
+
+
+def _fusable_activation(node: ir.Node, unit: Mapping[str, str]) -> str | None:
+    """The MAC/Add node an activation is fused into on the BPU, or None."""
+    if node.op_type not in ACTIVATION_OPS and node.op_type != "Mul":
+        return None
+    acts = _activation_inputs(node)
+    if node.op_type == "Mul":  # SiLU: x * Sigmoid(x)
+        if len(acts) != 2:
+            return None
+        sig = next((v for v in acts if v.producer() is not None and v.producer().op_type == "Sigmoid"), None)
+        if sig is None:
+            return None
+        other = acts[0] if acts[1] is sig else acts[1]
+        if sig.producer().inputs[0] is not other:
+            return None
+        src = other.producer()
+    else:
+        if len(acts) != 1:
+            return None
+        src = acts[0].producer()
+    if src is None or unit.get(src.name) != "bpu":
+        return None
+    if op_class(src) in MAC_CLASSES or src.op_type == "Add" or src.op_type in ACTIVATION_OPS:
+        return src.name
+    return None
+
+
+class CostModel:
+    """Costs a model whose nodes are placed on the BPU or the CPU."""
+
+    def __init__(self, hardware: Hardware | None = None, dtype: str = "int16") -> None:
+        self.hw = hardware or load_hardware()
+        if dtype not in self.hw["bpu_dtype_bytes"]:
+            raise ValueError(f"unknown BPU dtype {dtype!r}")
+        self.dtype = dtype
+
+    # per value -----------------------------------------------------------------------
+    def _on_chip(self, value: ir.Value) -> bool:
+        n = num_elements(value)
+        return n is not None and n * self.hw.bpu_bytes(self.dtype) <= self.hw["bpu_onchip_tensor_bytes"]
+
+    # per op --------------------------------------------------------------------------
+    def bpu_op(self, node: ir.Node, unit: Mapping[str, str], fused_into: str | None = None) -> OpCost:
+        hw, dtype = self.hw, self.dtype
+        cls = op_class(node)
+        macs = node_macs(node)
+        nbytes = hw.bpu_bytes(dtype)
+        if cls == "free" or node.op_type == "Constant":
+            return OpCost(node.name, node.op_type, "bpu", cls, 0, 0.0, 0.0, 0.0, 0.0, 0, 0.0, "free")
+        out_elems = _elements(node.outputs)
+        if fused_into is not None:
+            cycles = out_elems / hw["bpu_elements_per_cycle"]["fused"][dtype]
+            return OpCost(node.name, node.op_type, "bpu", cls, 0, cycles, cycles / hw.bpu_hz, cycles / hw.bpu_hz,
+                          0.0, 0, 0.0, "fused", fused_into=fused_into)
+        # DDR traffic: weights always; activations that do not fit on chip, or that cross
+        # to or from the CPU (those live in DDR).
+        ddr = _weight_elements(node) * nbytes
+        for v in _activation_inputs(node):
+            producer = v.producer()
+            in_ddr = producer is None or unit.get(producer.name) != "bpu" or not self._on_chip(v)
+            ddr += (num_elements(v) or 0) * nbytes if in_ddr else 0
+        for v in node.outputs:
+            to_ddr = v.is_graph_output() or not self._on_chip(v) or any(
+                unit.get(c.name) != "bpu" for c, _ in v.uses())
+            ddr += (num_elements(v) or 0) * nbytes if to_ddr else 0
+        peak = hw["bpu_macs_per_cycle"][dtype]
+        if cls in MAC_CLASSES:
+            cin, cout = _mac_shape(node)
+            lanes = hw["bpu_mac_lanes"][dtype]
+            fill = _lane_fill(cin, lanes) * _lane_fill(cout, lanes)
+            util = hw["bpu_mac_efficiency"][cls] * fill
+            compute = macs / (peak * util) if macs else 0.0
+        else:
+            rate = hw["bpu_elements_per_cycle"][cls if cls in hw["bpu_elements_per_cycle"] else "other"][dtype]
+            touched = max(out_elems, _elements(_activation_inputs(node)))
+            compute = touched / rate
+        memory = ddr * hw.bpu_hz / hw["ddr_bandwidth_bytes_per_s"]
+        overhead = hw["bpu_op_overhead_cycles"]
+        cycles = max(compute, memory) + overhead
+        bound = "compute" if compute >= memory else "memory"
+        if overhead > max(compute, memory):
+            bound = "overhead"
+        util = macs / (cycles * peak) if macs and cycles else 0.0
+        return OpCost(node.name, node.op_type, "bpu", cls, macs, cycles, cycles / hw.bpu_hz,
+                      compute / hw.bpu_hz, memory / hw.bpu_hz, int(ddr), util, bound)
+
+    def cpu_op(self, node: ir.Node) -> OpCost:
+        cpu = self.hw["cpu"]
+        cls = op_class(node)
+        macs = node_macs(node)
+        if node.op_type == "Constant":
+            return OpCost(node.name, node.op_type, "cpu", cls, 0, 0.0, 0.0, 0.0, 0.0, 0, 0.0, "free")
+        if cls == "free":  # a view: only the dispatch
+            s = cpu["view_op_overhead_s"]
+            return OpCost(node.name, node.op_type, "cpu", cls, 0, s * cpu["clock_hz"], s, 0.0, 0.0, 0, 0.0, "overhead")
+        in_elems = _elements(_activation_inputs(node))
+        out_elems = _elements(node.outputs)
+        nbytes = 4 * (in_elems + out_elems + _weight_elements(node))
+        threads = cpu["threads"]
+        if macs:
+            flops_per_s = cpu["clock_hz"] * cpu["gemm_flops_per_cycle"] * threads * cpu["thread_efficiency"]
+            compute = 2 * macs / flops_per_s
+        else:
+            per_elem = cpu["flops_per_element"].get(cls, cpu["flops_per_element"]["other"])
+            flops_per_s = cpu["clock_hz"] * cpu["vector_flops_per_cycle"] * threads * cpu["thread_efficiency"]
+            compute = per_elem * max(in_elems, out_elems) / flops_per_s
+        memory = nbytes / cpu["memory_bandwidth_bytes_per_s"]
+        seconds = max(compute, memory) + cpu["op_overhead_s"]
+        bound = "compute" if compute >= memory else "memory"
+        if cpu["op_overhead_s"] > max(compute, memory):
+            bound = "overhead"
+        peak = cpu["clock_hz"] * cpu["gemm_flops_per_cycle"] * threads
+        util = 2 * macs / (seconds * peak) if macs else 0.0
+        return OpCost(node.name, node.op_type, "cpu", cls, macs, seconds * cpu["clock_hz"], seconds, compute,
+                      memory, int(nbytes), util, bound)
+
+    def conversion(self, value: ir.Value | None, elements: int, direction: str, kind: str,
+                   src: int | None = None, dst: int | None = None) -> TransferCost:
+        """A CPU-side conversion between fp32 NCHW and the BPU's quantized aligned layout;
+        transfers between segments add the sync latency."""
+        hw = self.hw
+        cpu = hw["cpu"]
+        nbytes = elements * (4 + hw.bpu_bytes(self.dtype))
+        convert = max(elements / cpu["convert_elements_per_s"], nbytes / cpu["memory_bandwidth_bytes_per_s"])
+        sync = hw["transfer_sync_s"] if kind == "transfer" else 0.0
+        name = value.name if value is not None else "?"
+        return TransferCost(name, direction, elements, nbytes, sync + convert, sync, convert, src, dst, kind)
+
+    # whole model ---------------------------------------------------------------------
+    def estimate(self, model: ir.Model, placement: Mapping[str, str] | None = None,
+                 partition: Any = None) -> Estimate:
+        """Cost one inference. ``placement`` maps node names to "bpu"/"cpu" (default: the
+        nodes' ``edgec.unit`` metadata, else the BPU); ``partition`` (a PartitionResult)
+        supplies segments and transfers when given, else they are derived here."""
+        nodes = list(model.graph)
+        unit = {n.name: _unit_of(n, placement) for n in nodes}
+        segment_of = _segment_index(nodes, unit, partition)
+        fused: dict[str, str] = {}
+        for n in nodes:
+            if unit[n.name] == "bpu":
+                target = _fusable_activation(n, unit)
+                if target is not None:
+                    fused[n.name] = fused.get(target, target)
+        ops: list[OpCost] = []
+        by_name: dict[str, OpCost] = {}
+        for n in nodes:
+            cost = self.bpu_op(n, unit, fused.get(n.name)) if unit[n.name] == "bpu" else self.cpu_op(n)
+            cost.segment = segment_of.get(n.name)
+            ops.append(cost)
+            by_name[n.name] = cost
+
+        transfers = self._transfers(model, unit, segment_of, partition)
+        io = self._io(model, unit)
+        overhead = self.hw["inference_overhead_s"]
+        timeline = _timeline(nodes, ops, transfers, io, overhead, segment_of)
+        subgraphs = _count_subgraphs(nodes, unit, segment_of, partition)
+        return Estimate(ops, transfers, io, overhead, timeline, self.dtype, subgraphs)
+
+    def _transfers(self, model: ir.Model, unit: Mapping[str, str], segment_of: Mapping[str, int],
+                   partition: Any) -> list[TransferCost]:
+        values = _values_by_name(model)
+        result: list[TransferCost] = []
+        if partition is not None and getattr(partition, "transfers", None) is not None:
+            for t in partition.transfers:
+                name = getattr(t, "value", None)
+                name = name.name if hasattr(name, "name") else name
+                value = values.get(name)
+                elements = num_elements(value) if value is not None else None
+                if elements is None:
+                    elements = int(getattr(t, "nbytes", 0) or 0) // 4
+                direction = _direction(getattr(t, "direction", ""))
+                result.append(self.conversion(value, elements, direction, "transfer",
+                                              getattr(t, "src_segment", None), getattr(t, "dst_segment", None)))
+            return result
+        seen: set[tuple[str, str]] = set()
+        for n in model.graph:
+            for v in n.inputs:
+                if v is None or v.const_value is not None or v.producer() is None:
+                    continue
+                src, dst = unit[v.producer().name], unit[n.name]
+                if src == dst or (v.name, dst) in seen or v.producer().op_type == "Constant":
+                    continue
+                seen.add((v.name, dst))
+                result.append(self.conversion(v, num_elements(v) or 0, f"{src}->{dst}", "transfer",
+                                              segment_of.get(v.producer().name), segment_of.get(n.name)))
+        return result
+
+    def _io(self, model: ir.Model, unit: Mapping[str, str]) -> list[TransferCost]:
+        io = []
+        for v in model.graph.inputs:
+            if any(unit.get(c.name) == "bpu" and op_class(c) != "free" for c, _ in v.uses()):
+                io.append(self.conversion(v, num_elements(v) or 0, "cpu->bpu", "quantize"))
+        for v in model.graph.outputs:
+            p = v.producer()
+            if p is not None and unit.get(p.name) == "bpu":
+                io.append(self.conversion(v, num_elements(v) or 0, "bpu->cpu", "dequantize"))
+        return io
+
+
+def _direction(text: str) -> str:
+    text = str(text).lower()
+    if "bpu" in text and "cpu" in text:
+        return "bpu->cpu" if text.index("bpu") < text.index("cpu") else "cpu->bpu"
+    return text or "?"
+
+
+def _unit_of(node: ir.Node, placement: Mapping[str, str] | None) -> str:
+    if placement is not None and node.name in placement:
+        return placement[node.name]
+    return node.metadata_props.get("edgec.unit", "bpu")
+
+
+def _values_by_name(model: ir.Model) -> dict[str, ir.Value]:
+    values = {v.name: v for v in model.graph.inputs}
+    for n in model.graph:
+        for v in n.outputs:
+            values[v.name] = v
+    return values
+
+
+def _segment_index(nodes: list[ir.Node], unit: Mapping[str, str], partition: Any) -> dict[str, int]:
+    """Segment of each node: the partition's, else runs of one unit in topological order."""
+    result: dict[str, int] = {}
+    if partition is not None and getattr(partition, "segments", None):
+        for seg in partition.segments:
+            for n in seg.nodes:
+                result[n if isinstance(n, str) else n.name] = seg.index
+        if all(n.name in result for n in nodes):
+            return result
+    seg, last = -1, None
+    for n in nodes:
+        if unit[n.name] != last:
+            seg, last = seg + 1, unit[n.name]
+        result.setdefault(n.name, seg)
+    return result
+
+
+def _count_subgraphs(nodes: list[ir.Node], unit: Mapping[str, str], segment_of: Mapping[str, int],
+                     partition: Any) -> dict[str, int]:
+    if partition is not None and getattr(partition, "segments", None):
+        counts = {"bpu": 0, "cpu": 0}
+        for seg in partition.segments:
+            counts[seg.unit] = counts.get(seg.unit, 0) + 1
+        return counts
+    seen: dict[str, set[int]] = {"bpu": set(), "cpu": set()}
+    for n in nodes:
+        if op_class(n) != "free":
+            seen.setdefault(unit[n.name], set()).add(segment_of[n.name])
+    return {u: len(s) for u, s in seen.items()}
+
+
+def _timeline(nodes: list[ir.Node], ops: list[OpCost], transfers: list[TransferCost], io: list[TransferCost],
+              overhead_s: float, segment_of: Mapping[str, int]) -> list[TimelineEvent]:
+    """Sequential schedule: runtime call, input quantize, then segments in order, each
+    preceded by the transfers into it, then output dequantize."""
+    events: list[TimelineEvent] = []
+    t = 0.0
+
+    def add(lane: str, name: str, seconds: float, **args: Any) -> None:
+        nonlocal t
+        if seconds <= 0:
+            return
+        events.append(TimelineEvent(lane, name, t, seconds, args))
+        t += seconds
+
+    add("runtime", "runtime call", overhead_s)
+    for q in io:
+        if q.kind == "quantize":
+            add("quantize", f"quantize {q.value}", q.seconds, elements=q.elements, bytes=q.nbytes)
+    order = sorted({segment_of[n.name] for n in nodes})
+    by_segment: dict[int, list[OpCost]] = {s: [] for s in order}
+    for o in ops:
+        by_segment.setdefault(o.segment if o.segment is not None else -1, []).append(o)
+    pending = list(transfers)
+    for s in sorted(by_segment):
+        for tr in [tr for tr in pending if tr.dst_segment == s]:
+            add("transfer", f"{tr.direction} {tr.value}", tr.seconds, bytes=tr.nbytes, sync_s=tr.sync_s)
+            pending.remove(tr)
+        for o in by_segment[s]:
+            add(o.unit, o.name, o.seconds, op_type=o.op_type, macs=o.macs, cycles=o.cycles, bound=o.bound,
+                segment=o.segment)
+    for tr in pending:  # transfers without a destination segment
+        add("transfer", f"{tr.direction} {tr.value}", tr.seconds, bytes=tr.nbytes, sync_s=tr.sync_s)
+    for q in io:
+        if q.kind == "dequantize":
+            add("quantize", f"dequantize {q.value}", q.seconds, elements=q.elements, bytes=q.nbytes)
+    return events

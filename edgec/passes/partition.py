@@ -1,0 +1,768 @@
+"""partition: place every node on the BPU or the CPU and cut the graph into segments.
+
+Steps, each a function here:
+
+1. :func:`place_nodes` asks the backend's support predicates (for the X5,
+   :mod:`edgec.backends.x5.ops`); a node that breaks a constraint goes to the CPU with
+   that constraint's message as its reason. Shape-only ops (Reshape, Squeeze, Flatten,
+   ...) are no BPU ops: they are folded into the BPU when a neighbour is on the BPU and
+   the layout allows it, else they run on the CPU. User overrides come last.
+2. :func:`form_segments` groups nodes of one unit into segments. A segment is what runs
+   as one launch: it need not be connected, but contracting it must not create a cycle
+   in the segment DAG. Segments are runs of one unit in a topological order chosen to
+   keep each unit going as long as it can (which is acyclic by construction), then
+   same-unit segments are merged wherever the segment DAG stays acyclic.
+3. :func:`find_transfers` lists the tensors crossing between the CPU and the BPU.
+   Graph inputs come from the CPU and graph outputs go to it, so an input read by a BPU
+   segment and a BPU output that is a graph output are transfers too.
+4. The cost-aware step moves a small BPU island to the CPU when the cost model says its
+   transfers cost more than the BPU saves; each such move is a reported decision.
+
+Constants (initializers and ``Constant`` nodes) never cross: every segment that reads
+one gets its own copy. A ``Constant`` node is listed in the segment of its first
+consumer. Results go to ``ctx.analyses["partition"]`` (a :class:`PartitionResult`) and to
+each node's ``metadata_props`` (``edgec.unit``, ``edgec.segment``); nothing else in the
+model changes, except that nodes without a unique name get one (placement is by name).
+"""
+
+from __future__ import annotations
+
+import heapq
+import itertools
+import math
+from collections.abc import Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from typing import Any, ClassVar, Literal, Protocol
+
+import onnx_ir as ir
+
+from edgec.errors import OptionError
+from edgec.pipeline import Diagnostic, Pass, PassContext, PassResult
+
+Unit = Literal["bpu", "cpu"]
+Direction = Literal["cpu->bpu", "bpu->cpu"]
+
+UNIT_KEY = "edgec.unit"
+SEGMENT_KEY = "edgec.segment"
+USER_CPU_REASON = "{op} is placed on the CPU by the user (partition.run_on_cpu)"
+NO_BPU_NEIGHBOUR = "{op} is not a BPU operator and has no BPU neighbour to fold into: placing on CPU"
+MOVED_REASON = "{op} is in a small BPU island whose transfers cost more than the BPU saves: placed on CPU by the cost model"
+
+
+class OperatorSupport(Protocol):
+    """What the partition asks a backend about each node."""
+
+    def reason(self, node: ir.Node) -> str | None:
+        """Why ``node`` cannot run on the accelerator, or None when it can."""
+
+    def is_foldable(self, node: ir.Node) -> bool:
+        """Whether ``node`` only changes layout and is absorbed next to accelerator ops."""
+
+    def is_constant(self, node: ir.Node) -> bool:
+        """Whether ``node`` produces a compile-time constant (copied into every segment)."""
+
+
+# --------------------------------------------------------------------------- results
+
+
+@dataclass(frozen=True)
+class Segment:
+    """Nodes of one unit run as one launch; ``inputs``/``outputs`` are the values crossing in and out."""
+
+    index: int
+    unit: Unit
+    nodes: list[str]
+    inputs: list[str]
+    outputs: list[str]
+
+
+@dataclass(frozen=True)
+class Transfer:
+    """A tensor crossing between the CPU and the BPU.
+
+    ``src_segment`` is the producing segment (None: a graph input, from the host);
+    ``dst_segment`` the consuming one (None: only the host reads it, a graph output).
+    A value from one BPU segment to another crosses twice (out to the CPU, back in).
+    """
+
+    value: str
+    nbytes: int
+    src_segment: int | None
+    dst_segment: int | None
+    direction: Direction
+    elements: int = 0
+
+
+@dataclass
+class PartitionResult:
+    placement: dict[str, Unit]
+    reasons: dict[str, str]
+    segments: list[Segment]
+    transfers: list[Transfer]
+    decisions: list[str] = field(default_factory=list)
+    estimated_ms: float | None = None
+
+    @property
+    def bpu_subgraphs(self) -> int:
+        return sum(1 for s in self.segments if s.unit == "bpu")
+
+    @property
+    def cpu_subgraphs(self) -> int:
+        return sum(1 for s in self.segments if s.unit == "cpu")
+
+    @property
+    def transfer_bytes(self) -> int:
+        return sum(t.nbytes for t in self.transfers)
+
+    @property
+    def segment_of(self) -> dict[str, int]:
+        return {n: s.index for s in self.segments for n in s.nodes}
+
+    def stats(self) -> dict[str, Any]:
+        units = list(self.placement.values())
+        return {
+            "bpu_nodes": units.count("bpu"),
+            "cpu_nodes": units.count("cpu"),
+            "bpu_subgraphs": self.bpu_subgraphs,
+            "cpu_subgraphs": self.cpu_subgraphs,
+            "transfers": len(self.transfers),
+            "transfer_bytes": self.transfer_bytes,
+            "decisions": len(self.decisions),
+        }
+
+
+# --------------------------------------------------------------------------- graph helpers
+
+
+def _subgraph_free_values(node: ir.Node) -> list[ir.Value]:
+    """Values a node's subgraphs (If/Loop/Scan bodies) read from outside them."""
+    graphs = [a.value for a in node.attributes.values() if a.type == ir.AttributeType.GRAPH]
+    graphs += [g for a in node.attributes.values() if a.type == ir.AttributeType.GRAPHS for g in a.value]
+    free: dict[int, ir.Value] = {}
+    for graph in graphs:
+        defined = {id(v) for v in graph.inputs} | {id(v) for v in graph.initializers.values()}
+        for inner in ir.traversal.RecursiveGraphIterator(graph):
+            for v in inner.outputs:
+                defined.add(id(v))
+        for inner in ir.traversal.RecursiveGraphIterator(graph):
+            sub = [a.value for a in inner.attributes.values() if a.type == ir.AttributeType.GRAPH]
+            sub += [g for a in inner.attributes.values() if a.type == ir.AttributeType.GRAPHS for g in a.value]
+            for g in sub:
+                defined |= {id(v) for v in g.inputs} | {id(v) for v in g.initializers.values()}
+            for v in inner.inputs:
+                if v is not None and id(v) not in defined:
+                    free[id(v)] = v
+    return list(free.values())
+
+
+def values_read(node: ir.Node) -> list[ir.Value]:
+    """Every value ``node`` reads: its inputs and what its subgraphs read from outside."""
+    seen: dict[int, ir.Value] = {}
+    for v in node.inputs:
+        if v is not None:
+            seen.setdefault(id(v), v)
+    if any(a.type in (ir.AttributeType.GRAPH, ir.AttributeType.GRAPHS) for a in node.attributes.values()):
+        for v in _subgraph_free_values(node):
+            seen.setdefault(id(v), v)
+    return list(seen.values())
+
+
+@dataclass
+class _GraphView:
+    """The top-level graph as the partition sees it: node order and data edges."""
+
+    nodes: list[ir.Node]
+    order: dict[int, int]  # id(node) -> position in a topological order
+    reads: dict[int, list[ir.Value]]  # id(node) -> non-constant values it reads
+    consumers: dict[int, list[ir.Node]]  # id(value) -> top-level nodes reading it
+    constants: list[ir.Node]  # Constant nodes (attached, never placed by themselves)
+    constant_readers: dict[int, list[ir.Node]]  # id(constant value) -> top-level nodes reading it
+    constant_ids: set[int] = field(default_factory=set)
+
+    @classmethod
+    def of(cls, graph: ir.Graph, support: OperatorSupport) -> _GraphView:
+        nodes = list(graph)
+        constant_ids = {id(n) for n in nodes if support.is_constant(n)}
+        view = cls(nodes, {}, {}, {}, [n for n in nodes if id(n) in constant_ids], {}, constant_ids)
+        for n in nodes:
+            rs = []
+            for v in values_read(n):
+                if view.is_constant_value(v):
+                    view.constant_readers.setdefault(id(v), []).append(n)
+                else:
+                    rs.append(v)
+                    view.consumers.setdefault(id(v), []).append(n)
+            view.reads[id(n)] = rs
+        view.order = _topological_order(nodes, view.reads)
+        return view
+
+    def is_constant_value(self, value: ir.Value) -> bool:
+        """Values every segment gets its own copy of: initializers and constant nodes' outputs."""
+        if value.is_initializer():
+            return True
+        producer = value.producer()
+        return producer is not None and id(producer) in self.constant_ids
+
+    def producers(self, node: ir.Node) -> list[ir.Node]:
+        out = []
+        for v in self.reads[id(node)]:
+            p = v.producer()
+            if p is not None and id(p) in self.order:
+                out.append(p)
+        return out
+
+    def successors(self, node: ir.Node) -> list[ir.Node]:
+        return [c for v in node.outputs for c in self.consumers.get(id(v), ())]
+
+
+def _topological_order(nodes: list[ir.Node], reads: Mapping[int, list[ir.Value]]) -> dict[int, int]:
+    """Position of each node in a topological order (the graph's own order when valid)."""
+    position = {id(n): i for i, n in enumerate(nodes)}
+    ok = True
+    for n in nodes:
+        for v in reads[id(n)]:
+            p = v.producer()
+            if p is not None and id(p) in position and position[id(p)] >= position[id(n)]:
+                ok = False
+                break
+        if not ok:
+            break
+    if ok:
+        return position
+    from edgec.errors import GraphStructureError
+
+    indegree = {id(n): 0 for n in nodes}
+    succ: dict[int, list[ir.Node]] = {id(n): [] for n in nodes}
+    for n in nodes:
+        for v in reads[id(n)]:
+            p = v.producer()
+            if p is not None and id(p) in position:
+                indegree[id(n)] += 1
+                succ[id(p)].append(n)
+    heap = [(position[id(n)], n) for n in nodes if indegree[id(n)] == 0]
+    heapq.heapify(heap)
+    order: dict[int, int] = {}
+    while heap:
+        _, n = heapq.heappop(heap)
+        order[id(n)] = len(order)
+        for s in succ[id(n)]:
+            indegree[id(s)] -= 1
+            if indegree[id(s)] == 0:
+                heapq.heappush(heap, (position[id(s)], s))
+    if len(order) != len(nodes):
+        raise GraphStructureError("the graph has a cycle: it cannot be partitioned")
+    return order
+
+
+def ensure_node_names(graph: ir.Graph) -> int:
+    """Give every top-level node a unique name (placement is keyed by name); return how many changed."""
+    seen: set[str] = set()
+    renamed = 0
+    for i, n in enumerate(graph):
+        if n.name and n.name not in seen:
+            seen.add(n.name)
+            continue
+        base = n.name or f"{n.op_type}_{i}"
+        name = base
+        for k in itertools.count(1):
+            if name not in seen:
+                break
+            name = f"{base}_{k}"
+        n.name = name
+        seen.add(name)
+        renamed += 1
+    return renamed
+
+
+def _format(message: str, node: ir.Node) -> str:
+    return message.format(op=node.op_type)
+
+
+# --------------------------------------------------------------------------- 1. placement
+
+
+def place_nodes(
+    view: _GraphView,
+    support: OperatorSupport,
+    run_on_cpu: Iterable[str] = (),
+    run_on_bpu: Iterable[str] = (),
+) -> tuple[dict[str, Unit], dict[str, str], list[Diagnostic]]:
+    """Each non-constant node's unit and, for CPU nodes, the reason (the constraint's message)."""
+    run_on_cpu, run_on_bpu = set(run_on_cpu), set(run_on_bpu)
+    placement: dict[str, Unit] = {}
+    reasons: dict[str, str] = {}
+    diagnostics: list[Diagnostic] = []
+    constants = {id(n) for n in view.constants}
+    pending: list[ir.Node] = []  # foldable ops that wait for a BPU neighbour
+    for n in view.nodes:
+        if id(n) in constants:
+            continue
+        reason = support.reason(n)
+        if reason is not None:
+            placement[n.name], reasons[n.name] = "cpu", reason
+        elif support.is_foldable(n):
+            pending.append(n)
+        else:
+            placement[n.name] = "bpu"
+    # Fold shape-only ops next to the BPU, along chains of them.
+    changed = True
+    undecided = {id(n): n for n in pending}
+    while changed and undecided:
+        changed = False
+        for key, n in list(undecided.items()):
+            neighbours = view.producers(n) + view.successors(n)
+            if any(placement.get(m.name) == "bpu" for m in neighbours):
+                placement[n.name] = "bpu"
+                del undecided[key]
+                changed = True
+    for n in undecided.values():
+        placement[n.name], reasons[n.name] = "cpu", _format(NO_BPU_NEIGHBOUR, n)
+    by_name = {n.name: n for n in view.nodes}
+    for name in sorted(run_on_cpu):
+        if name in placement:
+            placement[name], reasons[name] = "cpu", _format(USER_CPU_REASON, by_name[name])
+    for name in sorted(run_on_bpu):
+        if name in placement:
+            if name in reasons:
+                diagnostics.append(Diagnostic(
+                    "warning", f"placed on the BPU by run_on_bpu although: {reasons.pop(name)}", "partition", name))
+            placement[name] = "bpu"
+    return placement, reasons, diagnostics
+
+
+# --------------------------------------------------------------------------- 2. segments
+
+
+def _unit_runs(view: _GraphView, placement: Mapping[str, Unit]) -> list[list[ir.Node]]:
+    """Runs of one unit in a topological order that stays on a unit while it has ready work."""
+    placed = [n for n in view.nodes if n.name in placement]
+    placed_ids = {id(n) for n in placed}
+    indegree = {id(n): 0 for n in placed}
+    succ: dict[int, list[ir.Node]] = {id(n): [] for n in placed}
+    for n in placed:
+        preds = {id(p): p for p in view.producers(n) if id(p) in placed_ids}
+        indegree[id(n)] = len(preds)
+        for p in preds.values():
+            succ[id(p)].append(n)
+    ready: dict[str, list[tuple[int, int, ir.Node]]] = {"bpu": [], "cpu": []}
+    for n in placed:
+        if indegree[id(n)] == 0:
+            heapq.heappush(ready[placement[n.name]], (view.order[id(n)], id(n), n))
+    runs: list[list[ir.Node]] = []
+    unit: str | None = None
+    while ready["bpu"] or ready["cpu"]:
+        if unit is None or not ready[unit]:
+            # Switch to the unit whose next ready node comes first in the graph's order.
+            unit = min((u for u in ready if ready[u]), key=lambda u: ready[u][0][0])
+            runs.append([])
+        _, _, n = heapq.heappop(ready[unit])
+        runs[-1].append(n)
+        for s in succ[id(n)]:
+            indegree[id(s)] -= 1
+            if indegree[id(s)] == 0:
+                heapq.heappush(ready[placement[s.name]], (view.order[id(s)], id(s), s))
+    return runs
+
+
+def _merge_segments(groups: list[list[ir.Node]], units: list[str], view: _GraphView) -> list[list[ir.Node]]:
+    """Merge same-unit groups wherever the group DAG stays acyclic (``groups`` in topological order)."""
+    group_of = {id(n): g for g, nodes in enumerate(groups) for n in nodes}
+    succ: dict[int, set[int]] = {g: set() for g in range(len(groups))}
+    for g, nodes in enumerate(groups):
+        for n in nodes:
+            for s in view.successors(n):
+                h = group_of.get(id(s))
+                if h is not None and h != g:
+                    succ[g].add(h)
+    members = {g: list(nodes) for g, nodes in enumerate(groups)}
+
+    def topological() -> list[int]:
+        indegree = dict.fromkeys(succ, 0)
+        for hs in succ.values():
+            for h in hs:
+                indegree[h] += 1
+        heap = [g for g, d in indegree.items() if d == 0]
+        heapq.heapify(heap)
+        out = []
+        while heap:
+            g = heapq.heappop(heap)
+            out.append(g)
+            for h in succ[g]:
+                indegree[h] -= 1
+                if indegree[h] == 0:
+                    heapq.heappush(heap, h)
+        assert len(out) == len(succ), "segment DAG has a cycle"
+        return out
+
+    def reachable(order: list[int]) -> dict[int, int]:
+        """Bitmask of the groups reachable from each group by a path of length >= 1."""
+        reach: dict[int, int] = {}
+        for g in reversed(order):
+            mask = 0
+            for h in succ[g]:
+                mask |= (1 << h) | reach[h]
+            reach[g] = mask
+        return reach
+
+    changed = True
+    while changed:
+        changed = False
+        order = topological()
+        position = {g: i for i, g in enumerate(order)}
+        reach = reachable(order)
+        for b in list(order):
+            if b not in succ:
+                continue
+            # Earlier same-unit groups; those with an edge into b first, then the nearest.
+            candidates = [a for a in succ if units[a] == units[b] and position[a] < position[b]]
+            candidates.sort(key=lambda a: (b not in succ[a], -position[a]))
+            for a in candidates:
+                # a is before b, so b cannot reach a: merging makes a cycle iff a reaches b
+                # through another group.
+                if any(h != b and (reach[h] >> b) & 1 for h in succ[a]):
+                    continue
+                members[a].extend(members.pop(b))
+                succ[a] = (succ[a] | succ.pop(b)) - {a, b}
+                for g, hs in succ.items():
+                    if b in hs:
+                        hs.discard(b)
+                        if g != a:
+                            hs.add(a)
+                order = topological()
+                position = {g: i for i, g in enumerate(order)}
+                reach = reachable(order)
+                changed = True
+                break
+    return _toposort_groups(list(members.values()), view)
+
+
+def _toposort_groups(groups: list[list[ir.Node]], view: _GraphView) -> list[list[ir.Node]]:
+    group_of = {id(n): g for g, nodes in enumerate(groups) for n in nodes}
+    indegree = [0] * len(groups)
+    succ: list[set[int]] = [set() for _ in groups]
+    for g, nodes in enumerate(groups):
+        for n in nodes:
+            for s in view.successors(n):
+                h = group_of.get(id(s))
+                if h is not None and h != g and h not in succ[g]:
+                    succ[g].add(h)
+                    indegree[h] += 1
+    first = [min(view.order[id(n)] for n in nodes) for nodes in groups]
+    heap = [(first[g], g) for g in range(len(groups)) if indegree[g] == 0]
+    heapq.heapify(heap)
+    out: list[list[ir.Node]] = []
+    while heap:
+        _, g = heapq.heappop(heap)
+        out.append(sorted(groups[g], key=lambda n: view.order[id(n)]))
+        for h in succ[g]:
+            indegree[h] -= 1
+            if indegree[h] == 0:
+                heapq.heappush(heap, (first[h], h))
+    assert len(out) == len(groups), "segment DAG has a cycle"
+    return out
+
+
+def form_segments(view: _GraphView, placement: Mapping[str, Unit], merge: bool = True) -> list[list[ir.Node]]:
+    """Groups of same-unit nodes (constants excluded), in a topological order of the segment DAG."""
+    runs = _unit_runs(view, placement)
+    units = [placement[r[0].name] for r in runs]
+    return _merge_segments(runs, units, view) if merge else _toposort_groups(runs, view)
+
+
+def _value_nbytes(value: ir.Value) -> tuple[int, int]:
+    """(elements, bytes) of a value with a static shape; (0, 0) when unknown."""
+    shape = value.shape
+    if shape is None or not all(isinstance(d, int) for d in shape.dims):
+        return 0, 0
+    elements = math.prod(shape.dims)
+    itemsize = value.dtype.itemsize if value.dtype is not None else 4
+    return elements, int(math.ceil(elements * itemsize))
+
+
+def _build_segments(
+    view: _GraphView, groups: list[list[ir.Node]], placement: Mapping[str, Unit], graph: ir.Graph
+) -> tuple[list[Segment], dict[str, int]]:
+    segment_of: dict[int, int] = {id(n): i for i, nodes in enumerate(groups) for n in nodes}
+    members: list[list[ir.Node]] = [list(nodes) for nodes in groups]
+    # Attach each Constant node to the segment of its first consumer.
+    for c in view.constants:
+        targets = [segment_of[id(m)] for v in c.outputs for m in view.constant_readers.get(id(v), ())
+                   if id(m) in segment_of]
+        if not targets and not members:
+            members.append([])
+            groups.append([])
+        index = min(targets) if targets else len(members) - 1
+        segment_of[id(c)] = index
+        members[index].append(c)
+    graph_outputs = {id(v) for v in graph.outputs}
+    segments = []
+    for i, nodes in enumerate(members):
+        nodes.sort(key=lambda n: view.order[id(n)])
+        unit = placement[groups[i][0].name] if groups[i] else "cpu"
+        ids = {id(n) for n in nodes}
+        inputs: dict[int, ir.Value] = {}
+        outputs: dict[int, ir.Value] = {}
+        for n in nodes:
+            for v in view.reads[id(n)]:
+                p = v.producer()
+                if p is None or id(p) not in ids:
+                    inputs.setdefault(id(v), v)
+            for v in n.outputs:
+                readers = view.consumers.get(id(v), ())
+                if id(v) in graph_outputs or any(id(r) not in ids for r in readers):
+                    outputs.setdefault(id(v), v)
+        segments.append(Segment(i, unit, [n.name for n in nodes], [v.name for v in inputs.values()],
+                                [v.name for v in outputs.values()]))
+    return segments, {n.name: segment_of[id(n)] for n in view.nodes if id(n) in segment_of}
+
+
+# --------------------------------------------------------------------------- 3. transfers
+
+
+def find_transfers(view: _GraphView, segments: Sequence[Segment], graph: ir.Graph) -> list[Transfer]:
+    """Every CPU<->BPU crossing; graph inputs come from the CPU, graph outputs go to it.
+
+    A BPU value read outside its segment leaves the BPU once (``bpu->cpu``, to the first
+    CPU segment reading it, or to the host); each BPU segment reading a value produced
+    elsewhere gets it once (``cpu->bpu``).
+    """
+    seg_of = {n: s.index for s in segments for n in s.nodes}
+    unit_of = {s.index: s.unit for s in segments}
+    graph_outputs = {id(v) for v in graph.outputs}
+    values: dict[int, ir.Value] = {id(v): v for v in graph.inputs if not v.is_initializer()}
+    for n in view.nodes:
+        values.update((id(v), v) for v in n.outputs if not view.is_constant_value(v))
+    transfers: list[Transfer] = []
+    for key, v in values.items():
+        p = v.producer()
+        src = seg_of.get(p.name) if p is not None else None
+        src_unit = unit_of[src] if src is not None else "cpu"
+        readers = sorted({seg_of[r.name] for r in view.consumers.get(key, ()) if r.name in seg_of} - {src})
+        elements, nbytes = _value_nbytes(v)
+        if src_unit == "bpu" and (readers or key in graph_outputs):
+            cpu_readers = [d for d in readers if unit_of[d] == "cpu"]
+            dst = cpu_readers[0] if cpu_readers else None
+            transfers.append(Transfer(v.name, nbytes, src, dst, "bpu->cpu", elements))
+        for d in readers:
+            if unit_of[d] == "bpu":
+                transfers.append(Transfer(v.name, nbytes, src, d, "cpu->bpu", elements))
+    return transfers
+
+
+# --------------------------------------------------------------------------- 4. cost
+
+
+class _Costs:
+    """Milliseconds from the cost model, whichever of its interfaces it offers; cached."""
+
+    def __init__(self, model: Any) -> None:
+        self.model = model
+        self.cache: dict[tuple[int, str], float] = {}
+
+    def node_ms(self, node: ir.Node, unit: str, placement: Mapping[str, str]) -> float:
+        key = (id(node), unit)
+        if key not in self.cache:
+            m = self.model
+            if hasattr(m, "node_cost"):
+                ms = m.node_cost(node, unit, dtype="int16").ms
+            elif unit == "bpu":
+                ms = m.bpu_op(node, {**placement, node.name: "bpu"}).seconds * 1e3
+            else:
+                ms = m.cpu_op(node).seconds * 1e3
+            self.cache[key] = float(ms)
+        return self.cache[key]
+
+    def transfer_ms(self, t: Transfer) -> float:
+        m = self.model
+        if hasattr(m, "transfer_ms"):
+            return float(m.transfer_ms(t.nbytes))
+        elements = t.elements or t.nbytes // 4
+        return float(m.conversion(None, elements, t.direction, "transfer").seconds * 1e3)
+
+
+def _load_cost_model() -> Any | None:
+    try:
+        from edgec.backends.x5.cost import CostModel, load_hardware
+    except ImportError:
+        return None
+    return CostModel(load_hardware())
+
+
+# --------------------------------------------------------------------------- the whole partition
+
+
+@dataclass
+class _Layout:
+    placement: dict[str, Unit]
+    segments: list[Segment]
+    segment_of: dict[str, int]
+    transfers: list[Transfer]
+
+
+def _layout(view: _GraphView, placement: dict[str, Unit], graph: ir.Graph) -> _Layout:
+    groups = form_segments(view, placement)
+    segments, segment_of = _build_segments(view, groups, placement, graph)
+    full = dict(placement)
+    for n in view.constants:
+        if n.name in segment_of:
+            full[n.name] = segments[segment_of[n.name]].unit
+    return _Layout(full, segments, segment_of, find_transfers(view, segments, graph))
+
+
+def _total_ms(view: _GraphView, layout: _Layout, costs: _Costs) -> float:
+    constants = {id(n) for n in view.constants}
+    nodes = sum(costs.node_ms(n, layout.placement[n.name], layout.placement) for n in view.nodes if id(n) not in constants)
+    return nodes + sum(costs.transfer_ms(t) for t in layout.transfers)
+
+
+def _move_islands(
+    view: _GraphView,
+    placement: dict[str, Unit],
+    reasons: dict[str, str],
+    layout: _Layout,
+    costs: _Costs,
+    graph: ir.Graph,
+    pinned: set[str],
+    max_island_nodes: int,
+) -> tuple[_Layout, list[str], float]:
+    """Move small BPU segments to the CPU while that lowers the estimated total; report each move."""
+    decisions: list[str] = []
+    by_name = {n.name: n for n in view.nodes}
+    constants = {n.name for n in view.constants}
+    total = _total_ms(view, layout, costs)
+    rejected: set[frozenset[str]] = set()
+    improved = True
+    while improved:
+        improved = False
+        islands = [s for s in layout.segments if s.unit == "bpu"]
+        islands = [s for s in islands if len([n for n in s.nodes if n not in constants]) <= max_island_nodes]
+        islands.sort(key=lambda s: len(s.nodes))
+        for seg in islands:
+            names = [n for n in seg.nodes if n not in constants]
+            key = frozenset(names)
+            if key in rejected or not names or any(n in pinned for n in names):
+                continue
+            nodes = [by_name[n] for n in names]
+            saving = sum(costs.node_ms(n, "cpu", placement) - costs.node_ms(n, "bpu", placement) for n in nodes)
+            crossing = sum(costs.transfer_ms(t) for t in layout.transfers
+                           if t.src_segment == seg.index or t.dst_segment == seg.index)
+            if crossing <= saving:  # cannot win: skip the full re-evaluation
+                rejected.add(key)
+                continue
+            trial = dict(placement)
+            for n in names:
+                trial[n] = "cpu"
+            candidate = _layout(view, trial, graph)
+            new_total = _total_ms(view, candidate, costs)
+            if new_total < total - 1e-9:
+                moved = ", ".join(names[:4]) + (f" and {len(names) - 4} more" if len(names) > 4 else "")
+                decisions.append(
+                    f"moved BPU subgraph of {len(names)} node(s) ({moved}) to the CPU: estimated "
+                    f"{total:.3f} ms -> {new_total:.3f} ms (its transfers cost {crossing:.3f} ms, "
+                    f"the BPU saved {saving:.3f} ms)")
+                placement.update(trial)
+                for n in nodes:
+                    reasons[n.name] = _format(MOVED_REASON, n)
+                layout, total = candidate, new_total
+                improved = True
+                break
+            rejected.add(key)
+    return layout, decisions, total
+
+
+def partition_model(
+    model: ir.Model,
+    support: OperatorSupport | None = None,
+    *,
+    run_on_cpu: Sequence[str] = (),
+    run_on_bpu: Sequence[str] = (),
+    cost_model: Any = None,
+    max_island_nodes: int = 8,
+) -> tuple[PartitionResult, list[Diagnostic]]:
+    """Partition ``model`` (its top-level graph); does not touch the model except node names.
+
+    ``cost_model`` None skips the cost-aware step.
+    """
+    if support is None:
+        from edgec.backends.x5.ops import X5_SUPPORT
+
+        support = X5_SUPPORT
+    graph = model.graph
+    ensure_node_names(graph)
+    names = {n.name for n in graph}
+    for option, given in (("run_on_cpu", run_on_cpu), ("run_on_bpu", run_on_bpu)):
+        for name in given:
+            if name not in names:
+                raise OptionError(f"partition.{option}: no node named {name!r} in the model")
+    both = sorted(set(run_on_cpu) & set(run_on_bpu))
+    if both:
+        raise OptionError(f"partition: node {both[0]!r} is in both run_on_cpu and run_on_bpu")
+    view = _GraphView.of(graph, support)
+    placement, reasons, diagnostics = place_nodes(view, support, run_on_cpu, run_on_bpu)
+    layout = _layout(view, placement, graph)
+    decisions: list[str] = []
+    estimated: float | None = None
+    if cost_model is not None:
+        costs = _Costs(cost_model)
+        pinned = set(run_on_bpu) | set(run_on_cpu)
+        layout, decisions, estimated = _move_islands(
+            view, placement, reasons, layout, costs, graph, pinned, max_island_nodes)
+    result = PartitionResult(layout.placement, reasons, layout.segments, layout.transfers, decisions, estimated)
+    return result, diagnostics
+
+
+def annotate(model: ir.Model, result: PartitionResult) -> bool:
+    """Write each node's unit and segment into its metadata_props; return whether any changed."""
+    segment_of = result.segment_of
+    changed = False
+    for n in model.graph:
+        unit, seg = result.placement.get(n.name), segment_of.get(n.name)
+        if unit is None or seg is None:
+            continue
+        new = {UNIT_KEY: unit, SEGMENT_KEY: str(seg)}
+        if any(n.metadata_props.get(k) != v for k, v in new.items()):
+            n.metadata_props.update(new)
+            changed = True
+    return changed
+
+
+class Partition(Pass):
+    """Place each node on the BPU or the CPU and cut the graph into acyclic subgraphs.
+
+    Shape-only ops are folded into neighbouring BPU subgraphs; small BPU islands whose
+    transfers cost more than they save move to the CPU (each move reported). Annotates
+    nodes (``edgec.unit``, ``edgec.segment``) and leaves a PartitionResult in
+    ``ctx.analyses["partition"]``.
+    """
+
+    name: ClassVar[str] = "partition"
+    kind: ClassVar[str] = "transform"  # it only writes node metadata
+
+    @dataclass(frozen=True)
+    class Options:
+        run_on_cpu: tuple[str, ...] = ()
+        run_on_bpu: tuple[str, ...] = ()
+        cost_aware: bool = True
+        max_island_nodes: int = 8
+
+    def __init__(self, support: OperatorSupport | None = None, cost_model: Any = None) -> None:
+        self.support = support
+        self.cost_model = cost_model
+
+    def run(self, model: ir.Model, ctx: PassContext) -> PassResult:
+        options = ctx.options_for(self)
+        if options.max_island_nodes < 0:
+            raise OptionError("partition.max_island_nodes must be >= 0")
+        support = self.support or getattr(ctx.backend, "op_support", None)
+        cost_model = None
+        if options.cost_aware:
+            cost_model = self.cost_model or getattr(ctx.backend, "cost_model", None) or _load_cost_model()
+        result, diagnostics = partition_model(
+            model, support,
+            run_on_cpu=options.run_on_cpu, run_on_bpu=options.run_on_bpu,
+            cost_model=cost_model, max_island_nodes=options.max_island_nodes,
+        )
+        diagnostics += [Diagnostic("info", d, self.name) for d in result.decisions]
+        ctx.analyses["partition"] = result
+        modified = annotate(model, result)
+        return PassResult(model, modified, result.stats(), diagnostics)

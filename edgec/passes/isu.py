@@ -196,8 +196,8 @@ def count_non4d(model: ir.Model) -> list[tuple[str, Dims | None, str | None]]:
 
 @dataclass(frozen=True)
 class ISUOptions:
-    """``presimplify``: run the simplify pass first when shapes are not all static or
-    constants are left unfolded (ISU needs static shapes). ``fold_reshapes``: merge
+    """``presimplify``: when shapes are not all static, run shape inference first, and
+    the simplify pass if that is not enough (ISU needs static shapes). ``fold_reshapes``: merge
     Reshape chains and drop Reshapes that change nothing, after the rewrite."""
 
     presimplify: bool = True
@@ -220,18 +220,22 @@ class ISU(Pass):
     def run(self, model: ir.Model, ctx: PassContext) -> PassResult:
         options: ISUOptions = ctx.options_for(self)
         diagnostics: list[Diagnostic] = []
-        before = count_non4d(model)
-        if options.presimplify and _needs_simplify(model.graph):
-            from edgec.passes.simplify import Simplify
+        if options.presimplify and _missing_shapes(model.graph):
+            from edgec import ir as eir
 
-            # onnxsim takes a size threshold below 2 GB
-            result = Simplify().run(model, dataclasses.replace(ctx, byte_budget=min(ctx.byte_budget, 2**30)))
-            diagnostics.extend(result.diagnostics)
-            model = result.model
+            model = eir.infer_shapes(model)
+            if _missing_shapes(model.graph):
+                from edgec.passes.simplify import Simplify
+
+                # onnxsim takes a size threshold below 2 GB
+                result = Simplify().run(model, dataclasses.replace(ctx, byte_budget=min(ctx.byte_budget, 2**30)))
+                diagnostics.extend(result.diagnostics)
+                model = result.model
+        before = count_non4d(model)
         opset = model.opset_imports.get("", model.opset_imports.get("ai.onnx", 1))
-        if opset < 7:
+        if opset < 5:  # Reshape took its shape as an attribute
             stats = _stats(before, count_non4d(model), {}, Counter(), Counter())
-            diagnostics.append(Diagnostic("warning", f"opset {opset} is older than 7: ISU left the model as it was", self.name))
+            diagnostics.append(Diagnostic("warning", f"opset {opset} is older than 5: ISU left the model as it was", self.name))
             ctx.analyses[self.name] = stats
             return PassResult(model, False, stats, diagnostics)
         rewriter = _Rewriter(model.graph, opset)
@@ -270,12 +274,9 @@ def _stats(
     }
 
 
-def _needs_simplify(graph: ir.Graph) -> bool:
-    """True when a value lacks a static shape or a non-Constant node folds to a constant."""
-    constant = _constant_values(graph)
+def _missing_shapes(graph: ir.Graph) -> bool:
+    """True when a tensor some node computes lacks a static shape."""
     for node in graph:
-        if node.op_type != "Constant" and node.outputs and all(o in constant for o in node.outputs):
-            return True
         for value in node.outputs:
             if _is_tensor(value) and _static_shape(value) is None:
                 return True
@@ -341,6 +342,7 @@ class _Rewriter:
         self.reasons: dict[str, str] = {}
         self.reason_by_value: dict[str, str] = {}
         self.boundary = False
+        self.shape_outputs: set[ir.Value] = set()
         self.rules: dict[str, Callable[[ir.Node], None]] = {op: self._elementwise for op in ELEMENTWISE}
         self.rules.update({op: self._reduce for op in REDUCE})
         self.rules.update({op: self._channel_first for op in CHANNEL_FIRST})
@@ -352,7 +354,7 @@ class _Rewriter:
             "Unsqueeze": self._reshape, "Identity": self._identity,
             "Concat": self._concat, "Split": self._split, "Slice": self._slice,
             "Gather": self._gather, "ArgMax": self._argmax, "ArgMin": self._argmax,
-            "Pad": self._pad, "Expand": self._expand, "Tile": self._tile, "CumSum": self._cumsum,
+            "Shape": self._shape, "Size": self._shape, "Pad": self._pad, "Expand": self._expand, "Tile": self._tile, "CumSum": self._cumsum,
         })
 
     # ------------------------------------------------------------------ driver
@@ -364,6 +366,11 @@ class _Rewriter:
             self.rule_name = node.op_type
             if node.outputs and all(o in self.constant for o in node.outputs):
                 continue  # folds to a constant: the backend never runs it
+            if node.op_type not in _NONDETERMINISTIC and node.inputs and all(
+                v is None or v in self.constant for v in node.inputs
+            ) and not any(a.type in (ir.AttributeType.GRAPH, ir.AttributeType.GRAPHS) for a in node.attributes.values()):
+                self.constant.update(node.outputs)  # fed by a folded Shape
+                continue
             rule = self.rules.get(node.op_type) if node.domain in ("", "ai.onnx") else None
             if rule is None:
                 self._keep(node, f"ISU has no 4D rewrite for {node.domain + '::' if node.domain else ''}{node.op_type}")
@@ -411,6 +418,12 @@ class _Rewriter:
                     continue
                 value4, layout = self.four[out]
                 name, is_output = out.name, out.is_graph_output()
+                if out in self.shape_outputs:
+                    ir.convenience.replace_all_uses_with(out, value4, replace_graph_outputs=True)
+                    if is_output:
+                        out.name = self._fresh(f"{name}_isu_old")
+                        value4.name = name
+                    continue
                 same = tuple(value4.shape.dims) == layout.shape
                 if same and (not is_output or (value4.producer() in self.created and not value4.is_graph_output())):
                     restored = value4
@@ -425,6 +438,8 @@ class _Rewriter:
                         )
                     self.boundary = True
                 ir.convenience.replace_all_uses_with(out, restored, replace_graph_outputs=True)
+                if restored is not value4 and name in self.reason_by_value:
+                    self.reason_by_value[restored.name] = self.reason_by_value[name]
                 if is_output:
                     out.name = self._fresh(f"{name}_isu_old")
                     restored.name = name
@@ -584,6 +599,23 @@ class _Rewriter:
 
     # ------------------------------------------------------------------ rules
 
+    def _shape(self, node: ir.Node) -> None:
+        """Shape and Size of a static shape are constants: nothing of them runs."""
+        (out,) = node.outputs
+        shape = np.array(self.shape(node.inputs[0]), dtype=np.int64)
+        if node.op_type == "Size":
+            value = np.array(shape.prod(), dtype=np.int64)
+        else:
+            rank = len(shape)
+            start = int(self._attr(node, "start", 0))
+            end = int(self._attr(node, "end", rank))
+            value = shape[slice(max(-rank, min(start, rank)), max(-rank, min(end, rank)) if end < rank else None)]
+        constant = self._initializer(value, f"{out.name or 'shape'}_value")
+        self.constant.add(constant)
+        self.constant.add(out)
+        self.four[out] = (constant, Layout(value.shape, ()))  # restored as itself by finish()
+        self.shape_outputs.add(out)
+
     def _identity(self, node: ir.Node) -> None:
         (x,), (out,) = node.inputs, node.outputs
         layout = self.layout(x)
@@ -595,6 +627,8 @@ class _Rewriter:
         out_shape = self.shape(out)
         data = [0] if node.op_type in _FIRST_INPUT_ONLY else range(len(node.inputs))
         data = [i for i in data if node.inputs[i] is not None]
+        if self.opset < 7 and any(self.shape(node.inputs[i]) != out_shape for i in data):
+            raise _Unsupported("opset < 7 broadcasting (the broadcast/axis attributes) has no 4D form here")
         candidates = [
             self.four[node.inputs[i]][1] for i in data
             if node.inputs[i] in self.four and self.shape(node.inputs[i]) == out_shape
@@ -651,6 +685,8 @@ class _Rewriter:
         sa, sb, so = self.shape(a), self.shape(b), self.shape(out)
         if len(sa) != 2 or len(sb) != 2:
             raise _Unsupported("Gemm inputs are not 2D")
+        if self.opset < 7:
+            raise _Unsupported("opset < 7: its 4D form needs Add with NumPy broadcasting")
         alpha, beta = float(self._attr(node, "alpha", 1.0)), float(self._attr(node, "beta", 1.0))
         trans_a, trans_b = int(self._attr(node, "transA", 0)), int(self._attr(node, "transB", 0))
         m, k = (sa[1], sa[0]) if trans_a else sa
@@ -851,10 +887,11 @@ class _Rewriter:
             if out_layout is None:
                 raise _Unsupported(f"no 4D layout of the lookup's output {list(self.shape(out))}")
             idx_array = self.const_array(indices)
-            flat = (
-                self.const_value(indices, idx_array.reshape(count)) if idx_array is not None
-                else self._emit("Reshape", [indices, self._shape_const((count,))], {}, [(count,)], [indices.dtype])[0]
-            )
+            if idx_array is not None:
+                flat = self.const_value(indices, idx_array.reshape(count))
+            else:
+                (flat,) = self._emit("Reshape", [indices, self._shape_const((count,))], {}, [(count,)], [indices.dtype])
+                self.reason_by_value[flat.name] = "Gather takes its indices 1D to give a 4D output"
             table4 = self.as4d(data, (1, 1, *shape))
             (value4,) = self._emit_like(node, [table4, flat], [out_layout.dims], override={"axis": 2})
             self.set_out(out, value4, out_layout)

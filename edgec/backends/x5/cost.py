@@ -6,8 +6,9 @@ docs/x5-cost-model.md). The model, per inference:
 - **BPU op**: ``max(compute cycles, DDR cycles) + fixed overhead``. Compute cycles of a
   MAC op are ``MACs / (peak MACs/cycle[dtype] x utilisation)``, where utilisation is a
   base efficiency times the fraction of the MAC array's reduction and output lanes the
-  op fills (the reduction runs over input channels per group x kernel taps, so a
-  depthwise 3x3 fills 9 of them: far less efficient). Other ops process ``elements/cycle[class]`` (vector unit).
+  op fills (the reduction runs over input channels per group x kernel taps). A
+  depthwise conv uses only the diagonal of the array's input x output cross product
+  (each output channel reads its own input channel), 1/lanes of it: far less efficient. Other ops process ``elements/cycle[class]`` (vector unit).
   DDR bytes are the weights (always read) plus every activation too large to stay in the
   on-chip buffer (written by its producer, read by its consumers). Activation functions
   right after a MAC op (Relu, Clip, the SiLU Mul ...) are fused into it.
@@ -64,23 +65,28 @@ DATA_OPS = frozenset({
     "Upsample", "Pad", "Tile", "Expand", "DepthToSpace", "SpaceToDepth", "ScatterND",
     "ScatterElements", "Range", "NonZero", "Trilu",
 })
+# On the BPU a Concat is its producers writing into slices of one buffer and a Split its
+# consumers reading slices of it: no data moves, only the op's fixed overhead remains.
+ALIAS_OPS = frozenset({"Concat", "Split"})
 MAC_CLASSES = ("conv", "depthwise", "matmul")
 
 
 def op_class(node: ir.Node) -> str:
     """The cost class of a node: conv, depthwise, matmul, elementwise, normalize, pool,
-    data, free, or other (costed like normalize)."""
+    data, alias (Concat/Split), free (views, constants), or other."""
     op = node.op_type
     if op in ("Conv", "ConvTranspose", "ConvInteger", "QLinearConv"):
         group = node.attributes.get("group")
         return "depthwise" if group is not None and group.as_int() > 1 else "conv"
     if op in ("Gemm", "MatMul", "MatMulInteger", "QLinearMatMul", "Einsum", "LSTM", "GRU", "RNN"):
         weights = [v for v in node.inputs[:2] if v is not None]
-        if op in ("MatMul", "Einsum") and all(v.const_value is None for v in weights):
+        if op in ("MatMul", "Einsum") and not any(_is_constant(v) for v in weights):
             return "matmul"  # activation x activation (attention): no resident weights
         return "conv"  # a Gemm / MatMul with a weight is a 1x1 conv on the BPU
     if op in FREE_OPS:
         return "free"
+    if op in ALIAS_OPS:
+        return "alias"
     if op in ELEMENTWISE_OPS:
         return "elementwise"
     if op in NORMALIZE_OPS:
@@ -242,14 +248,19 @@ class Estimate:
 def _weight_elements(node: ir.Node) -> int:
     total = 0
     for v in node.inputs:
-        if v is not None and v.const_value is not None:
+        if v is not None and _is_constant(v):
             n = num_elements(v)
             total += n or 0
     return total
 
 
+def _is_constant(value: ir.Value) -> bool:
+    producer = value.producer()
+    return value.const_value is not None or (producer is not None and producer.op_type == "Constant")
+
+
 def _activation_inputs(node: ir.Node) -> list[ir.Value]:
-    return [v for v in node.inputs if v is not None and v.const_value is None]
+    return [v for v in node.inputs if v is not None and not _is_constant(v)]
 
 
 def _elements(values: Iterable[ir.Value | None]) -> int:
@@ -333,6 +344,10 @@ class CostModel:
         if cls == "free" or node.op_type == "Constant":
             return OpCost(node.name, node.op_type, "bpu", cls, 0, 0.0, 0.0, 0.0, 0.0, 0, 0.0, "free")
         out_elems = _elements(node.outputs)
+        if cls == "alias":
+            cycles = float(hw["bpu_op_overhead_cycles"])
+            return OpCost(node.name, node.op_type, "bpu", cls, 0, cycles, cycles / hw.bpu_hz, 0.0, 0.0, 0, 0.0,
+                          "overhead")
         if fused_into is not None:
             cycles = out_elems / hw["bpu_elements_per_cycle"]["fused"][dtype]
             return OpCost(node.name, node.op_type, "bpu", cls, 0, cycles, cycles / hw.bpu_hz, cycles / hw.bpu_hz,
@@ -352,7 +367,11 @@ class CostModel:
         if cls in MAC_CLASSES:
             cin, cout = _mac_shape(node)
             lanes = hw["bpu_mac_lanes"][dtype]
-            fill = _lane_fill(cin, lanes) * _lane_fill(cout, lanes)
+            if cls == "depthwise":  # each output channel reads only its own input channel: the
+                # array's input x output cross product is used on its diagonal only
+                fill = _lane_fill(cin, lanes) / lanes
+            else:
+                fill = _lane_fill(cin, lanes) * _lane_fill(cout, lanes)
             util = hw["bpu_mac_efficiency"][cls] * fill
             compute = macs / (peak * util) if macs else 0.0
         else:
@@ -460,7 +479,7 @@ class CostModel:
         seen: set[tuple[str, str]] = set()
         for n in model.graph:
             for v in n.inputs:
-                if v is None or v.const_value is not None or v.producer() is None:
+                if v is None or _is_constant(v) or v.producer() is None:
                     continue
                 src, dst = unit[v.producer().name], unit[n.name]
                 if src == dst or (v.name, dst) in seen or v.producer().op_type == "Constant":

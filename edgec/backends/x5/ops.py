@@ -257,7 +257,7 @@ def gemm_as_conv(node: ir.Node) -> Fields | None:
 
 @constraint()
 def single_output(node: ir.Node) -> Fields | None:
-    """{op} with {count} outputs is not supported on the BPU (only its first output, e.g. no MaxPool indices or BatchNormalization training statistics): placing on CPU"""
+    """{op} with {count} outputs in use is not supported on the BPU (only its first output): placing on CPU"""
     used = [v for v in node.outputs[1:] if v.name and (v.uses() or v.is_graph_output())]
     return {"count": len(node.outputs)} if used else None
 
@@ -415,7 +415,8 @@ class OpSupport:
 
 
 def _ops(names: str, extra: tuple[Constraint, ...] = (), note: str = "", generic: tuple[Constraint, ...] = GENERIC) -> dict[str, OpSupport]:
-    return {n: OpSupport(n, generic + extra, note) for n in names.split()}
+    # Shape and type first, then the op's own rules (the most specific message), then the rest.
+    return {n: OpSupport(n, generic[:2] + extra + generic[2:], note) for n in names.split()}
 
 
 _NO_RANK = tuple(c for c in GENERIC if c is not rank_4d)
@@ -425,7 +426,7 @@ BPU_OPS: dict[str, OpSupport] = {
     **_ops("ConvTranspose", (constant_weight,), "2D transposed convolution"),
     **_ops("MatMul", (), "batched matrix product of 4D tensors (or a 4D tensor and a constant)"),
     **_ops("Gemm", (gemm_rank, gemm_as_conv), "mapped to a 1x1 Conv; its 2D input [rows, K] is read as [rows, K, 1, 1]", _NO_RANK),
-    **_ops("Add Sub Mul Div Max Min", (), "elementwise, 4D broadcast"),
+    **_ops("Add Sub Mul Div Max Min", (), "elementwise, 4D broadcast (SiLU runs as Sigmoid + Mul)"),
     **_ops("Relu Sigmoid Tanh Gelu Mish HardSwish HardSigmoid LeakyRelu Elu Softplus Erf Exp Log Sqrt Reciprocal Abs Neg", (), "elementwise (look-up table or native)"),
     **_ops("Clip", (constant_operands,), "ReLU6 and friends; min and max constant"),
     **_ops("Pow", (constant_operands,), "constant exponent (layer-norm decompositions)"),

@@ -120,7 +120,7 @@ class ControlLoop:
         self._warnings: list[str] = []
         self._active: int | None = None
         self._last_launch_stamp = -1
-        self._checked = False
+        self._checked = self._succeeded = False
         self._last_command: np.ndarray | None = None
         clock.start()
         self._origin = clock.now()
@@ -223,11 +223,14 @@ class ControlLoop:
             if rec.abandoned:
                 self._fault(step, "late_chunk", f"prediction from step {rec.stamp} arrived after its deadline")
             if c.error is not None:
+                if isinstance(c.error, RuntimeConfigError) and not self._succeeded:
+                    raise c.error  # a misconfiguration found by the first prediction
                 rec.outcome = "error"
                 kind = "bad_output" if isinstance(c.error, PolicyOutputError) else "policy_error"
                 self._fault(step, kind, f"{type(c.error).__name__}: {c.error}")
                 continue
             actions = c.prediction.actions
+            self._succeeded = True
             if self.config.keep_chunks:
                 rec.actions = actions
             if not self._checked:

@@ -73,7 +73,8 @@ class Aggregation(Protocol):
 
     ``counts[i]`` is how many actions slot ``i`` already holds (the new one has rank
     ``counts[i]``, rank 0 being the oldest chunk); the result for a slot is
-    ``totals / weights``. Returns the new ``(totals, weights)``.
+    ``totals / weights``. Returns the new ``(totals, weights)``. An aggregation whose
+    result is only the newest action sets ``replaces = True``.
     """
 
     def fold(
@@ -95,6 +96,8 @@ class ExpWeighted:
 @dataclass(frozen=True)
 class Latest:
     """The newest chunk wins (no averaging)."""
+
+    replaces = True  # the buffer then counts one action per slot
 
     def fold(self, totals, weights, counts, actions):
         return actions.copy(), np.ones_like(weights)
@@ -119,7 +122,10 @@ class ChunkBuffer:
         self.totals[slots], self.weights[slots] = self.aggregation.fold(
             self.totals[slots], self.weights[slots], self.counts[slots], actions[first:]
         )
-        self.counts[slots] += 1
+        if getattr(self.aggregation, "replaces", False):
+            self.counts[slots] = 1
+        else:
+            self.counts[slots] += 1
         self.newest[slots] = stamp
         return len(actions) - first
 

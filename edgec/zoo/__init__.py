@@ -9,7 +9,7 @@ Importing this package does not import torch; the names below load on first use.
 
 from __future__ import annotations
 
-__all__ = ["ZOO", "ModelSpec", "build", "example_inputs", "export_onnx", "zoo_names"]
+__all__ = ["ZOO", "ModelSpec", "build", "check_onnx", "example_inputs", "export_onnx", "export_spec", "zoo_names"]
 
 
 def __getattr__(name: str):

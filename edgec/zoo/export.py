@@ -49,7 +49,7 @@ from .policies import ConditionalUnet1D, LSTMPolicy, MLPChunkPolicy
 from .resnet import resnet18
 from .yolov8 import YOLOv8
 
-__all__ = ["ModelSpec", "ZOO", "build", "example_inputs", "export_onnx", "zoo_names", "main"]
+__all__ = ["ModelSpec", "ZOO", "build", "check_onnx", "example_inputs", "export_onnx", "export_spec", "zoo_names", "main"]
 
 SEED = 0
 
@@ -354,12 +354,25 @@ def export_onnx(
 ) -> Path:
     """Export zoo model ``name`` to ``path`` (named inputs/outputs, static shapes, batch 1).
 
+    ``config_overrides`` change the model's configuration (``ACTConfig`` fields for the
+    ACT models, the keys of ``example_inputs``' configuration for the others).
     ``exporter``: ``"torchscript"`` (torch's TorchScript-based exporter, the default:
     fast and a plain graph) or ``"dynamo"`` (``torch.export``-based; its lowest opset is
     18 and lower opsets are converted down). With ``check`` the file is run in
     onnxruntime and compared with torch. The file appears only when complete.
     """
-    spec = build(name, **config_overrides)
+    return export_spec(build(name, **config_overrides), path, opset=opset, check=check, exporter=exporter)
+
+
+def export_spec(
+    spec: ModelSpec,
+    path: str | os.PathLike,
+    *,
+    opset: int = 17,
+    check: bool = True,
+    exporter: str = "torchscript",
+) -> Path:
+    """``export_onnx`` for an already built ``ModelSpec``."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
     tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")

@@ -35,7 +35,9 @@ class SinusoidalPosEmb(nn.Module):
         self.register_buffer("freqs", freqs, persistent=False)
 
     def forward(self, t: torch.Tensor) -> torch.Tensor:  # [B] -> [B, dim]
-        x = t.float()[:, None] * self.freqs[None, :]
+        if t.dtype != self.freqs.dtype:
+            t = t.to(self.freqs.dtype)
+        x = t[:, None] * self.freqs[None, :]
         return torch.cat((x.sin(), x.cos()), dim=-1)
 
 

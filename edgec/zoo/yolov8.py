@@ -9,7 +9,7 @@ BatchNorm fused into the convs (as Ultralytics counts for its fused model) it ha
 ``forward`` returns the decoded inference output, as Ultralytics' ONNX export:
 [B, 4 + nc, anchors] with boxes (cx, cy, w, h) in input pixels and class scores after
 sigmoid; at 640x640 that is [1, 84, 8400]. The anchor points and strides are constants
-for the configured input size. ``raw=True`` gives the three per-level head maps
+for the configured input size. ``forward_raw`` gives the three per-level head maps
 [B, 64 + nc, H/s, W/s] instead.
 """
 
@@ -56,7 +56,7 @@ class C2f(nn.Module):
         self.m = nn.ModuleList(Bottleneck(self.c, self.c, shortcut, e=1.0) for _ in range(n))
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        y = list(self.cv1(x).chunk(2, 1))
+        y = list(self.cv1(x).split((self.c, self.c), 1))
         for m in self.m:
             y.append(m(y[-1]))
         return self.cv2(torch.cat(y, 1))
@@ -86,10 +86,11 @@ class DFL(nn.Module):
         self.conv = nn.Conv2d(c1, 1, 1, bias=False).requires_grad_(False)
         self.conv.weight.data[:] = torch.arange(c1, dtype=torch.float32).view(1, c1, 1, 1)
         self.c1 = c1
+        self.num_anchors: int | None = None  # set by Detect: a static size, no Shape ops in the export
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:  # [B, 4*c1, A] -> [B, 4, A]
-        b, _, a = x.shape
-        return self.conv(x.view(b, 4, self.c1, a).transpose(2, 1).softmax(1)).view(b, 4, a)
+        a = self.num_anchors or x.shape[2]
+        return self.conv(x.reshape(-1, 4, self.c1, a).transpose(2, 1).softmax(1)).reshape(-1, 4, a)
 
 
 def make_anchors(sizes: list[tuple[int, int]], strides: list[int], offset: float = 0.5):
@@ -107,6 +108,7 @@ class Detect(nn.Module):
         self.nc, self.nl, self.reg_max = nc, len(ch), reg_max
         self.no = nc + 4 * reg_max
         self.stride = [8, 16, 32][: self.nl]
+        self.dfl = DFL(reg_max)
         c2 = max(16, ch[0] // 4, reg_max * 4)
         c3 = max(ch[0], min(nc, 100))
         self.cv2 = nn.ModuleList(
@@ -115,8 +117,9 @@ class Detect(nn.Module):
         self.cv3 = nn.ModuleList(
             nn.Sequential(Conv(x, c3, 3), Conv(c3, c3, 3), nn.Conv2d(c3, nc, 1)) for x in ch
         )
-        self.dfl = DFL(reg_max)
         sizes = [(math.ceil(imgsz[0] / s), math.ceil(imgsz[1] / s)) for s in self.stride]
+        self.level_sizes = [h * w for h, w in sizes]
+        self.dfl.num_anchors = sum(self.level_sizes)
         anchors, strides = make_anchors(sizes, self.stride)
         self.register_buffer("anchors", anchors.transpose(0, 1)[None], persistent=False)  # [1, 2, A]
         self.register_buffer("strides", strides.transpose(0, 1)[None], persistent=False)  # [1, 1, A]
@@ -124,14 +127,14 @@ class Detect(nn.Module):
             a[-1].bias.data[:] = 1.0
             b[-1].bias.data[: nc] = math.log(5 / nc / (640 / s) ** 2)
 
-    def forward(self, xs: list[torch.Tensor], raw: bool = False):
-        xs = [torch.cat((self.cv2[i](x), self.cv3[i](x)), 1) for i, x in enumerate(xs)]
-        if raw:
-            return xs
-        b = xs[0].shape[0]
-        x = torch.cat([xi.view(b, self.no, -1) for xi in xs], 2)
+    def forward_raw(self, xs: list[torch.Tensor]) -> list[torch.Tensor]:
+        return [torch.cat((self.cv2[i](x), self.cv3[i](x)), 1) for i, x in enumerate(xs)]
+
+    def forward(self, xs: list[torch.Tensor]) -> torch.Tensor:
+        xs = self.forward_raw(xs)
+        x = torch.cat([xi.reshape(-1, self.no, n) for xi, n in zip(xs, self.level_sizes)], 2)
         box, cls = x.split((4 * self.reg_max, self.nc), 1)
-        lt, rb = self.dfl(box).chunk(2, 1)
+        lt, rb = self.dfl(box).split((2, 2), 1)
         x1y1, x2y2 = self.anchors - lt, self.anchors + rb
         dbox = torch.cat(((x1y1 + x2y2) / 2, x2y2 - x1y1), 1) * self.strides
         return torch.cat((dbox, cls.sigmoid()), 1)
@@ -182,7 +185,8 @@ class YOLOv8(nn.Module):
         ]
         self.model = nn.Sequential(*layers)
 
-    def forward(self, x: torch.Tensor, raw: bool = False):
+    def features(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """The neck's three outputs (strides 8, 16, 32)."""
         m = self.model
         x = m[1](m[0](x))
         x = m[2](x)
@@ -193,7 +197,14 @@ class YOLOv8(nn.Module):
         o3 = m[15](torch.cat((m[13](h12), p3), 1))
         o4 = m[18](torch.cat((m[16](o3), h12), 1))
         o5 = m[21](torch.cat((m[19](o4), p5), 1))
-        return m[22]([o3, o4, o5], raw=raw)
+        return [o3, o4, o5]
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return self.model[22](self.features(x))
+
+    def forward_raw(self, x: torch.Tensor) -> list[torch.Tensor]:
+        """Per-level head maps [B, 4*reg_max + nc, H/s, W/s], before DFL decoding."""
+        return self.model[22].forward_raw(self.features(x))
 
 
 def yolov8n(nc: int = 80, imgsz: tuple[int, int] = (640, 640)) -> YOLOv8:

@@ -328,6 +328,7 @@ def check_onnx(path: str | os.PathLike, spec: ModelSpec, rtol: float = 1e-4) -> 
 
     opts = ort.SessionOptions()
     opts.log_severity_level = 3
+    opts.add_session_config_entry("session.intra_op.allow_spinning", "0")  # a one-off run
     sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     got = dict(zip(spec.output_names, sess.run(spec.output_names, spec.inputs)))
     want = spec.torch_outputs()

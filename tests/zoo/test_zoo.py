@@ -25,6 +25,17 @@ from edgec.zoo.mobilenetv2 import mobilenet_v2
 from edgec.zoo.resnet import resnet18, resnet18_trunk
 from edgec.zoo.yolov8 import yolov8n
 
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_torch_thread():
+    """Small models on a shared CPU: one thread is faster than two spinning ones."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
+
+
 # ---------------------------------------------------------------- parameter counts
 # torchvision / Ultralytics / LeRobot reference figures. Built on the meta device: no
 # memory, no initialisation, only shapes.
@@ -75,7 +86,7 @@ def test_act_param_counts():
 # Small configurations: each builds, exports and runs in a few seconds of CPU.
 SMALL = {
     "act": dict(image_height=96, image_width=128, enc_layers=2),
-    "act_2cam": dict(image_height=96, image_width=128, enc_layers=2),
+    "act_2cam": dict(image_height=64, image_width=96, enc_layers=1, ff_dim=1024),
     "resnet18": dict(image_size=64),
     "mobilenetv2": dict(image_size=64),
     "efficientnet_b2": dict(image_size=64),
@@ -98,7 +109,7 @@ OUTPUT_SHAPES = {
 # ops each export must (count > 0) or must not (0) contain; exact counts where they say something
 OPS = {
     "act": {"Softmax": 2 + 2, "LayerNormalization": 2 * 2 + 3 + 1, "Shape": 0},  # 2 enc + 1 dec layer
-    "act_2cam": {"Softmax": 2 + 2, "Conv": 2 * 21, "Shape": 0},  # trunk run once per camera
+    "act_2cam": {"Softmax": 1 + 2, "Conv": 2 * 21, "Shape": 0},  # trunk run once per camera
     "resnet18": {"Conv": 20, "Gemm": 1},
     "mobilenetv2": {"Conv": 52, "Clip": 35},  # ReLU6
     "efficientnet_b2": {"Conv": 115, "GlobalAveragePool": 24, "Sigmoid": 92},  # SiLU + SE
@@ -114,7 +125,9 @@ def test_registry_names():
 
 
 def _run_ort(path, inputs):
-    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
+    opts = ort.SessionOptions()
+    opts.intra_op_num_threads = 1
+    sess = ort.InferenceSession(str(path), opts, providers=["CPUExecutionProvider"])
     names = [o.name for o in sess.get_outputs()]
     return dict(zip(names, sess.run(names, inputs)))
 
@@ -146,6 +159,8 @@ def test_export_runs_in_onnxruntime_and_matches_torch(name, tmp_path):
         assert _close(got[k], want[k]), (k, np.abs(got[k] - want[k]).max())
     ops = collections.Counter(n.op_type for n in model.graph.node)
     assert {op: ops[op] for op in OPS[name]} == OPS[name]
+    if name == "resnet18":  # estimated BatchNorm statistics: logits of a sane scale
+        assert 0.05 < float(want["logits"].std()) < 20.0
     assert not list(tmp_path.glob(".*.tmp"))  # nothing half-written left behind
 
 
@@ -165,11 +180,6 @@ def test_builds_are_deterministic():
         assert ka == kb and torch.equal(va, vb)
     np.testing.assert_array_equal(example_inputs("unet1d")["obs"], example_inputs("unet1d")["obs"])
     assert example_inputs("act", cameras=3, image_height=64, image_width=64).keys() == {"qpos", "image0", "image1", "image2"}
-
-
-def test_batchnorm_statistics_give_activations_of_sane_scale():
-    out = build("resnet18", image_size=64).torch_outputs()["logits"]
-    assert 0.05 < float(out.std()) < 20.0
 
 
 def test_bad_names_and_options():
@@ -208,10 +218,10 @@ def test_default_act_exports(tmp_path):
 
 def test_act_training_forward_and_loss():
     torch.manual_seed(0)
-    cfg = ACTConfig(image_height=64, image_width=64, chunk_size=5, enc_layers=1, vae_enc_layers=1,
+    cfg = ACTConfig(image_height=32, image_width=32, chunk_size=5, enc_layers=1, vae_enc_layers=1,
                     hidden=64, heads=4, ff_dim=128, state_dim=6, action_dim=6, cameras=2)
     model = ACT(cfg).train()
-    qpos, imgs = torch.randn(2, 6), [torch.randn(2, 3, 64, 64) for _ in range(2)]
+    qpos, imgs = torch.randn(2, 6), [torch.randn(2, 3, 32, 32) for _ in range(2)]
     actions = torch.randn(2, 5, 6)
     is_pad = torch.tensor([[False] * 5, [False, False, False, True, True]])
     hat, mu, logvar = model(qpos, *imgs, actions=actions, is_pad=is_pad)

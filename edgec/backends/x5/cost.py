@@ -453,8 +453,11 @@ class CostModel:
             ops.append(cost)
             by_name[n.name] = cost
 
-        transfers = self._transfers(model, unit, segment_of, partition)
-        io = self._io(model, unit)
+        crossings = self._transfers(model, unit, segment_of, partition)
+        transfers = [t for t in crossings if t.kind == "transfer"]
+        io = [t for t in crossings if t.kind != "transfer"]
+        if partition is None or getattr(partition, "transfers", None) is None:
+            io = self._io(model, unit)
         overhead = self.hw["inference_overhead_s"]
         timeline = _timeline(nodes, ops, transfers, io, overhead, segment_of)
         subgraphs = _count_subgraphs(nodes, unit, segment_of, partition)
@@ -465,16 +468,26 @@ class CostModel:
         values = _values_by_name(model)
         result: list[TransferCost] = []
         if partition is not None and getattr(partition, "transfers", None) is not None:
+            graph_inputs = {v.name for v in model.graph.inputs}
+            graph_outputs = {v.name for v in model.graph.outputs}
             for t in partition.transfers:
                 name = getattr(t, "value", None)
                 name = name.name if hasattr(name, "name") else name
                 value = values.get(name)
-                elements = num_elements(value) if value is not None else None
-                if elements is None:
+                elements = getattr(t, "elements", 0) or (num_elements(value) if value is not None else None)
+                if not elements:
                     elements = int(getattr(t, "nbytes", 0) or 0) // 4
                 direction = _direction(getattr(t, "direction", ""))
-                result.append(self.conversion(value, elements, direction, "transfer",
-                                              getattr(t, "src_segment", None), getattr(t, "dst_segment", None)))
+                src, dst = getattr(t, "src_segment", None), getattr(t, "dst_segment", None)
+                # a model input entering the BPU is the per-inference quantize, a model
+                # output leaving it (read by nothing else) the dequantize: no segment handoff
+                if src is None and name in graph_inputs:
+                    kind = "quantize"
+                elif dst is None and name in graph_outputs:
+                    kind = "dequantize"
+                else:
+                    kind = "transfer"
+                result.append(self.conversion(value, elements, direction, kind, src, dst))
             return result
         seen: set[tuple[str, str]] = set()
         for n in model.graph:
@@ -575,15 +588,22 @@ def _timeline(nodes: list[ir.Node], ops: list[OpCost], transfers: list[TransferC
     by_segment: dict[int, list[OpCost]] = {s: [] for s in order}
     for o in ops:
         by_segment.setdefault(o.segment if o.segment is not None else -1, []).append(o)
-    pending = list(transfers)
+    # A transfer runs just before the segment that reads it; one read by no segment (it
+    # leaves the BPU for the host, or for a later BPU segment) just after its producer.
+    def slot(tr: TransferCost) -> float:
+        if tr.dst_segment is not None:
+            return tr.dst_segment - 0.5
+        return (tr.src_segment if tr.src_segment is not None else -1) + 0.25
+
+    pending = sorted(transfers, key=slot)
     for s in sorted(by_segment):
-        for tr in [tr for tr in pending if tr.dst_segment == s]:
+        while pending and slot(pending[0]) < s:
+            tr = pending.pop(0)
             add("transfer", f"{tr.direction} {tr.value}", tr.seconds, bytes=tr.nbytes, sync_s=tr.sync_s)
-            pending.remove(tr)
         for o in by_segment[s]:
             add(o.unit, o.name, o.seconds, op_type=o.op_type, macs=o.macs, cycles=o.cycles, bound=o.bound,
                 segment=o.segment)
-    for tr in pending:  # transfers without a destination segment
+    for tr in pending:
         add("transfer", f"{tr.direction} {tr.value}", tr.seconds, bytes=tr.nbytes, sync_s=tr.sync_s)
     for q in io:
         if q.kind == "dequantize":

@@ -1,0 +1,324 @@
+"""The RDK X5 backend: a cycle-costed simulator of the board's BPU + Cortex-A55 CPU.
+
+``compile`` takes the partitioned model (pipeline ``simplify, isu, partition``), costs
+it with :mod:`edgec.backends.x5.cost` and writes the artifact:
+
+- ``model.onnx``: the partitioned model, each node annotated ``edgec.unit`` / ``edgec.segment``;
+- ``optimized_float.onnx``: the float model after ISU and partitioning (graph inputs and
+  outputs as in the original model);
+- ``segments/NNN_<unit>.onnx``: one model per segment, what ``load`` runs;
+- ``program.json``: segments, dtype, predicted latency;
+- ``layers.csv``: per op name, op type, unit, MACs, cycles, share, utilisation, bytes;
+- ``trace.json``: the timeline (Chrome trace format, opens in Perfetto);
+- ``report.json`` / ``report.md`` (written by the compiler from the returned report).
+
+Until the quantization pass lands, BPU ops are costed as int16 and executed in float.
+"""
+
+from __future__ import annotations
+
+import csv
+import time
+from pathlib import Path
+from typing import Any, ClassVar
+
+import numpy as np
+import onnx_ir as ir
+
+from edgec import ir as eir
+from edgec.analysis import model_macs, param_count
+from edgec.artifact import Artifact, write_program
+from edgec.backends.base import RunResult
+from edgec.backends.x5.cost import CostModel, Estimate, load_hardware
+from edgec.backends.x5.trace import write_trace
+from edgec.errors import BackendError
+from edgec.pipeline import PassContext, PipelineResult
+from edgec.report import CompileReport
+
+DEFAULT_DTYPE = "int16"
+QUANT_METHOD = "none (float path; int16 costed)"
+
+
+def _value_shapes(values) -> dict[str, list[int]]:
+    shapes = {}
+    for v in values:
+        dims = v.shape.dims if v.shape is not None else ()
+        shapes[v.name] = [d if isinstance(d, int) else -1 for d in dims]
+    return shapes
+
+
+def _check_inputs(inputs: dict[str, np.ndarray], expected: dict[str, list[int]]) -> None:
+    for name in inputs:
+        if name not in expected:
+            raise BackendError(f"unknown input {name!r}; the model takes {', '.join(expected)}")
+    for name, shape in expected.items():
+        if name not in inputs:
+            raise BackendError(f"missing input {name!r} of shape {list(shape)}")
+        got = tuple(np.shape(inputs[name]))
+        if len(got) != len(shape) or any(s not in (-1, g) for s, g in zip(shape, got)):
+            raise BackendError(f"input {name!r} has shape {list(got)}, the model expects {list(shape)}")
+
+
+class X5Executable:
+    """An X5 artifact loaded for running: segments executed in order (BPU segments in
+    float until quantization lands), with the simulator's predicted board latency."""
+
+    def __init__(self, artifact: Artifact) -> None:
+        from edgec.backends.x5.segments import SegmentedProgram
+
+        self.artifact = artifact
+        self.program = SegmentedProgram.from_artifact(artifact)
+        self._shapes = {k: list(v) for k, v in artifact.program.get("inputs", {}).items()}
+        self.input_names = list(self._shapes) or list(self.program.input_names)
+        self.output_names = list(self.program.output_names)
+        latency_ms = artifact.program.get("predicted_latency_ms")
+        self.predicted_latency_s = float(latency_ms) / 1e3 if latency_ms is not None else None
+
+    def input_shapes(self) -> dict[str, tuple[int, ...]]:
+        return {k: tuple(v) for k, v in self._shapes.items()}
+
+    def run(self, inputs: dict[str, np.ndarray]) -> RunResult:
+        if self._shapes:
+            _check_inputs(inputs, self._shapes)
+        start = time.perf_counter()
+        outputs = self.program.run(inputs)
+        elapsed = time.perf_counter() - start
+        return RunResult(outputs, elapsed, self.predicted_latency_s,
+                         {"segment_host_seconds": list(self.program.last_seconds)})
+
+
+class X5Backend:
+    """D-Robotics RDK X5 (Bayes-e BPU + 8x Cortex-A55), simulated and costed in cycles."""
+
+    name: ClassVar[str] = "x5"
+    description: ClassVar[str] = (
+        "D-Robotics RDK X5 simulator: BPU/CPU partition, int16 cycle cost model, "
+        "placement table, per-layer CSV and timeline trace"
+    )
+    default_pipeline: ClassVar[tuple[str, ...]] = ("simplify", "isu", "partition")
+    check_pipeline: ClassVar[tuple[str, ...]] = ("simplify", "isu", "partition")
+
+    def __init__(self, hardware_path: str | Path | None = None, dtype: str = DEFAULT_DTYPE) -> None:
+        self.hardware = load_hardware(hardware_path)
+        self.dtype = dtype
+
+    # the partition pass asks the backend for these
+    @property
+    def cost_model(self) -> CostModel:
+        return CostModel(self.hardware, self.dtype)
+
+    @property
+    def op_support(self) -> Any:
+        from edgec.backends.x5.ops import X5_SUPPORT
+
+        return X5_SUPPORT
+
+    # ------------------------------------------------------------------ check
+    def check(self, model: ir.Model, ctx: PassContext) -> Any:
+        """The placement table (node, op, unit, subgraph, reason) of the partitioned model."""
+        from edgec.backends.x5.check import placement_table
+
+        return placement_table(model, self._partition(model, ctx))
+
+    # ------------------------------------------------------------------ compile
+    def _partition(self, model: ir.Model, ctx: PassContext) -> Any:
+        partition = ctx.analyses.get("partition")
+        if partition is None:  # the partition pass was disabled: partition here, cost-unaware
+            from edgec.passes.partition import annotate, partition_model
+
+            partition, diagnostics = partition_model(model, self.op_support, cost_model=None)
+            annotate(model, partition)
+            ctx.analyses["partition"] = partition
+            ctx.diagnostics.extend(diagnostics)
+        return partition
+
+    def estimate(self, model: ir.Model, ctx: PassContext) -> Estimate:
+        """Cost the partitioned model (shapes inferred first when some are missing)."""
+        partition = self._partition(model, ctx)
+        if any(v.shape is None for n in model.graph for v in n.outputs):
+            eir.infer_shapes(model)
+        return self.cost_model.estimate(model, partition=partition)
+
+    def compile(self, model: ir.Model, ctx: PassContext, pipeline: PipelineResult, out_dir: Path) -> CompileReport:
+        from edgec.backends.x5.segments import SegmentedProgram
+
+        out_dir = Path(out_dir)
+        partition = self._partition(model, ctx)
+        estimate = self.estimate(model, ctx)
+        latency_ms = estimate.latency_s * 1e3
+
+        eir.save_model(model, out_dir / "model.onnx")
+        # Until quantization lands the compiled model is the float one: the same graph.
+        eir.save_model(model, out_dir / "optimized_float.onnx")
+        segments = SegmentedProgram(model, partition).save(out_dir)
+        inputs = _value_shapes(v for v in model.graph.inputs if not v.is_initializer())
+        outputs = _value_shapes(model.graph.outputs)
+        write_program(
+            out_dir, self.name,
+            inputs=inputs, outputs=outputs, segments=segments, dtype=self.dtype,
+            execution="float (BPU segments run in float until the quantization pass lands)",
+            predicted_latency_ms=latency_ms,
+            optimized_float="optimized_float.onnx",
+        )
+        write_layers_csv(out_dir / "layers.csv", estimate)
+        write_trace(out_dir / "trace.json", estimate)
+        return self._report(model, ctx, pipeline, partition, estimate, inputs, outputs)
+
+    # ------------------------------------------------------------------ report
+    def _report(self, model: ir.Model, ctx: PassContext, pipeline: PipelineResult, partition: Any,
+                estimate: Estimate, inputs: dict, outputs: dict) -> CompileReport:
+        latency_ms = estimate.latency_s * 1e3
+        bpu_ops = [o for o in estimate.ops_on("bpu") if o.bound != "free"]
+        cpu_ops = [o for o in estimate.ops_on("cpu") if o.bound != "free"]
+        breakdown = estimate.breakdown_ms()
+        report = CompileReport(
+            target=self.name,
+            model=ctx.analyses.get("model_name", model.graph.name or "model"),
+            latency_ms=latency_ms,
+            fps=1e3 / latency_ms if latency_ms > 0 else None,
+            bpu={
+                "ops": len(bpu_ops),
+                "subgraphs": partition.bpu_subgraphs,
+                "macs": estimate.bpu_macs,
+                "cycles": estimate.bpu_cycles,
+                "ms": breakdown["bpu"],
+                "dtype": self.dtype,
+            },
+            cpu={
+                "ops": len(cpu_ops),
+                "subgraphs": partition.cpu_subgraphs,
+                "macs": sum(o.macs for o in cpu_ops),
+                "ms": breakdown["cpu"],
+            },
+            transfers={
+                "count": len(estimate.transfers),
+                "bytes": sum(t.nbytes for t in estimate.transfers),
+                "ms": breakdown["transfers"],
+                "io_conversions": len(estimate.io),
+                "io_ms": breakdown["quantize"],
+            },
+            ddr_bytes=estimate.ddr_bytes,
+            isu=self._isu(model, ctx),
+            quantization={
+                "dtype": self.dtype,
+                "method": QUANT_METHOD,
+                "samples": None,
+                "min_cosine": None,
+                "calibration": _calibration_label(ctx.calibration),
+            },
+            passes=pipeline.records,
+            inputs=inputs,
+            outputs=outputs,
+            diagnostics=pipeline.diagnostics,
+        )
+        report.notes += [
+            f"latency is the simulator's estimate for the RDK X5 (hardware constants: "
+            f"edgec/backends/x5/hardware.json, fit in docs/x5-cost-model.md), not a measurement",
+            f"BPU ops are costed as {self.dtype} and executed in float: the quantization pass is not "
+            f"in the pipeline yet",
+            f"model: {model_macs(model) / 1e9:.3f} GMACs, {param_count(model) / 1e6:.2f} M parameters",
+        ]
+        if ctx.calibration == "random":
+            report.notes.append("calibration 'random': accepted; no quantization runs yet, so it has no effect")
+        report.sections += [
+            ("Where the time goes", time_table(estimate)),
+            ("Top 10 layers", top_layers_table(estimate, 10)),
+            ("CPU nodes", cpu_nodes_table(estimate, partition)),
+            ("Partition decisions", decisions_text(partition)),
+        ]
+        return report
+
+    def _isu(self, model: ir.Model, ctx: PassContext) -> dict[str, Any]:
+        stats = ctx.analyses.get("isu")
+        if stats:
+            result = {k: stats.get(k) for k in ("non4d_before", "non4d_after") if k in stats}
+            result["enabled"] = True
+            return result
+        from edgec.passes.isu import count_non4d
+
+        n = len(count_non4d(model))
+        return {"non4d_before": n, "non4d_after": n, "enabled": False}
+
+    # ------------------------------------------------------------------ load
+    def load(self, artifact: Artifact) -> X5Executable:
+        if "segments" not in artifact.program:
+            raise BackendError(f"{artifact.path}: program.json lists no segments (not an x5 artifact?)")
+        return X5Executable(artifact)
+
+
+def _calibration_label(calibration: Any) -> Any:
+    if calibration is None or isinstance(calibration, (str, int, float)):
+        return calibration
+    return type(calibration).__name__
+
+
+# ---------------------------------------------------------------------- artifact tables
+LAYER_COLUMNS = ("name", "op_type", "unit", "segment", "op_class", "macs", "cycles", "ms", "share",
+                 "utilisation", "bytes_moved", "bound", "fused_into")
+
+
+def write_layers_csv(path: Path, estimate: Estimate) -> None:
+    """One row per op: cycles are BPU cycles (1 GHz) for BPU ops, A55 cycles for CPU ops."""
+    total = estimate.latency_s or 1.0
+    with path.open("w", newline="") as f:
+        writer = csv.writer(f)
+        writer.writerow(LAYER_COLUMNS)
+        for o in estimate.ops:
+            writer.writerow([
+                o.name, o.op_type, o.unit, "" if o.segment is None else o.segment, o.op_class, o.macs,
+                f"{o.cycles:.0f}", f"{o.seconds * 1e3:.6f}", f"{o.seconds / total:.6f}",
+                f"{o.utilisation:.4f}", o.bytes_moved, o.bound, o.fused_into or "",
+            ])
+
+
+def time_table(estimate: Estimate) -> str:
+    total = estimate.latency_s * 1e3 or 1.0
+    b = estimate.breakdown_ms()
+    rows = [
+        ("BPU", b["bpu"], f"{len([o for o in estimate.ops_on('bpu') if o.bound != 'free'])} ops, "
+                          f"{estimate.subgraphs.get('bpu', 0)} subgraphs, {estimate.bpu_macs / 1e9:.2f} GMACs"),
+        ("CPU ops (A55, fp32)", b["cpu"], f"{len([o for o in estimate.ops_on('cpu') if o.bound != 'free'])} ops, "
+                                          f"{estimate.subgraphs.get('cpu', 0)} subgraphs"),
+        ("CPU<->BPU transfers", b["transfers"], f"{len(estimate.transfers)} transfers, "
+                                                f"{sum(t.nbytes for t in estimate.transfers) / 2**20:.2f} MiB converted"),
+        ("quantize inputs / dequantize outputs", b["quantize"], f"{len(estimate.io)} tensors"),
+        ("runtime call", b["runtime"], ""),
+    ]
+    lines = ["| where | ms | share | what |", "|---|---:|---:|---|"]
+    lines += [f"| {name} | {ms:.3f} | {100 * ms / total:.1f}% | {what} |" for name, ms, what in rows]
+    lines.append(f"| **total** | **{total:.3f}** | 100% | |")
+    return "\n".join(lines)
+
+
+def top_layers_table(estimate: Estimate, n: int = 10) -> str:
+    total = estimate.latency_s or 1.0
+    ops = sorted(estimate.ops, key=lambda o: -o.seconds)[:n]
+    lines = ["| layer | op | unit | ms | share | MMACs | utilisation | bound |", "|---|---|---|---:|---:|---:|---:|---|"]
+    for o in ops:
+        lines.append(f"| {o.name} | {o.op_type} | {o.unit.upper()} | {o.seconds * 1e3:.3f} | "
+                     f"{100 * o.seconds / total:.1f}% | {o.macs / 1e6:.1f} | {100 * o.utilisation:.1f}% | {o.bound} |")
+    return "\n".join(lines)
+
+
+def cpu_nodes_table(estimate: Estimate, partition: Any, limit: int = 100) -> str:
+    cpu = [o for o in estimate.ops_on("cpu") if o.op_type != "Constant"]
+    if not cpu:
+        return "None: every node runs on the BPU."
+    reasons = getattr(partition, "reasons", {}) or {}
+    lines = ["| node | op | ms | reason |", "|---|---|---:|---|"]
+    for o in cpu[:limit]:
+        lines.append(f"| {o.name} | {o.op_type} | {o.seconds * 1e3:.3f} | {reasons.get(o.name, '')} |")
+    if len(cpu) > limit:
+        lines.append(f"| ... {len(cpu) - limit} more (see layers.csv) | | | |")
+    return "\n".join(lines)
+
+
+def decisions_text(partition: Any) -> str:
+    segments = getattr(partition, "segments", [])
+    transfers = getattr(partition, "transfers", [])
+    lines = [f"{getattr(partition, 'bpu_subgraphs', 0)} BPU subgraph(s), {getattr(partition, 'cpu_subgraphs', 0)} "
+             f"CPU subgraph(s), {len(segments)} segments, {len(transfers)} crossings "
+             f"(including the model's inputs and outputs)."]
+    decisions = getattr(partition, "decisions", []) or []
+    lines += [""] + [f"- {d}" for d in decisions] if decisions else ["", "No cost-model moves."]
+    return "\n".join(lines)

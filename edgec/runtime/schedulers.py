@@ -15,6 +15,7 @@ from __future__ import annotations
 
 import math
 import warnings
+from collections import deque
 from dataclasses import dataclass, field
 from typing import ClassVar, Protocol
 
@@ -69,80 +70,129 @@ class StepAction:
 
 
 class Aggregation(Protocol):
-    """Folds one more action into the running totals of the steps it covers.
+    """How the buffered actions for one step are combined.
 
-    ``counts[i]`` is how many actions slot ``i`` already holds (the new one has rank
-    ``counts[i]``, rank 0 being the oldest chunk); the result for a slot is
-    ``totals / weights``. Returns the new ``(totals, weights)``. An aggregation whose
-    result is only the newest action sets ``replaces = True``.
+    A chunk's weight depends on its place in arrival order: ``log_weight(index)``, index
+    0 the first chunk accepted. Because the chunks covering any step are a contiguous
+    run of that order, ACT's rank weights ``exp(-m i)`` (``i = 0`` the oldest chunk
+    covering the step) are the same, after normalisation, as ``exp(-m index)``; so
+    one scalar per chunk suffices and folding a chunk is three vector operations. An
+    aggregation with ``replaces = True`` keeps only the newest action.
     """
 
-    def fold(
-        self, totals: np.ndarray, weights: np.ndarray, counts: np.ndarray, actions: np.ndarray
-    ) -> tuple[np.ndarray, np.ndarray]: ...
+    replaces: bool
+
+    def log_weight(self, index: int) -> float: ...
 
 
 @dataclass(frozen=True)
 class ExpWeighted:
-    """ACT's temporal ensemble: weight ``exp(-m * i)``, ``i = 0`` the oldest chunk."""
+    """ACT's temporal ensemble: weight ``exp(-m * i)``, ``i = 0`` the oldest chunk.
+
+    ``m > 0`` favours older chunks (ACT's choice), ``m = 0`` is a plain mean, ``m < 0``
+    favours newer ones.
+    """
 
     m: float = 0.01
+    replaces: ClassVar[bool] = False
 
-    def fold(self, totals, weights, counts, actions):
-        w = np.exp(-self.m * counts)
-        return totals + w[:, None] * actions, weights + w
+    def log_weight(self, index: int) -> float:
+        return -self.m * index
 
 
 @dataclass(frozen=True)
 class Latest:
     """The newest chunk wins (no averaging)."""
 
-    replaces = True  # the buffer then counts one action per slot
+    replaces: ClassVar[bool] = True
 
-    def fold(self, totals, weights, counts, actions):
-        return actions.copy(), np.ones_like(weights)
+    def log_weight(self, index: int) -> float:
+        return 0.0
+
+
+@dataclass
+class _Span:
+    first: int  # first step this chunk's actions serve (after the dropped ones)
+    last: int  # last step it covers
+    stamp: int
 
 
 class ChunkBuffer:
-    """Ring buffer over the next ``capacity`` steps: running totals, weights, counts."""
+    """Buffer over the next ``capacity`` steps: weighted totals and weights.
+
+    Rows ``step - origin`` of arrays twice the chunk size hold the steps of the window;
+    when the window passes the middle, the live half moves back to the start (one copy
+    per ``capacity`` steps), so a chunk always folds into one contiguous slice: adding
+    one costs O(k * action_dim), reading a step O(dim). The spans of the chunks still
+    in the window give each step's ensemble size and newest chunk. Weights are kept
+    relative to ``exp(log_base)``, rebased when they drift.
+    """
+
+    _REBASE = 50.0  # |log weight - log base| that triggers a rebase
 
     def __init__(self, capacity: int, action_dim: int, aggregation: Aggregation) -> None:
         self.capacity, self.action_dim, self.aggregation = capacity, action_dim, aggregation
-        self.totals = np.zeros((capacity, action_dim))
-        self.weights = np.zeros(capacity)
-        self.counts = np.zeros(capacity, dtype=np.int64)
-        self.newest = np.full(capacity, -1, dtype=np.int64)
+        self.totals = np.zeros((2 * capacity, action_dim))
+        self.weights = np.zeros(2 * capacity)
+        self.origin = 0  # the step held in row 0
+        self.spans: deque[_Span] = deque()
+        self._replaces = bool(getattr(aggregation, "replaces", False))
+        self._index, self._log_base = 0, 0.0
 
     def add(self, stamp: int, actions: np.ndarray, from_step: int) -> int:
         """Fold the actions for steps ``from_step .. stamp+len-1``; return how many."""
         first = max(from_step - stamp, 0)
-        if first >= len(actions):
+        n = len(actions) - first
+        if n <= 0:
             return 0
-        slots = np.arange(stamp + first, stamp + len(actions)) % self.capacity
-        self.totals[slots], self.weights[slots] = self.aggregation.fold(
-            self.totals[slots], self.weights[slots], self.counts[slots], actions[first:]
-        )
-        if getattr(self.aggregation, "replaces", False):
-            self.counts[slots] = 1
+        row = stamp + first - self.origin
+        assert row >= 0 and row + n <= 2 * self.capacity, "chunk outside the window"
+        rows = slice(row, row + n)
+        if self._replaces:
+            self.totals[rows] = actions[first:]
+            self.weights[rows] = 1.0
         else:
-            self.counts[slots] += 1
-        self.newest[slots] = stamp
-        return len(actions) - first
+            log_w = self.aggregation.log_weight(self._index) - self._log_base
+            if abs(log_w) > self._REBASE:
+                scale = math.exp(-log_w)
+                self.totals *= scale
+                self.weights *= scale
+                self._log_base, log_w = self._log_base + log_w, 0.0
+            weight = math.exp(log_w)
+            self.totals[rows] += weight * actions[first:] if weight != 1.0 else actions[first:]
+            self.weights[rows] += weight
+        self._index += 1
+        self.spans.append(_Span(stamp + first, stamp + len(actions) - 1, stamp))
+        return n
 
     def get(self, step: int) -> StepAction | None:
-        slot = step % self.capacity
-        if self.counts[slot] == 0:
+        spans = self.spans
+        lo = 0  # spans end in arrival order; for the current step none has ended
+        while lo < len(spans) and spans[lo].last < step:
+            lo += 1
+        hi = len(spans) - 1
+        while hi >= lo and spans[hi].first > step:  # arrived early, serves later steps
+            hi -= 1
+        if hi < lo or spans[lo].first > step:
             return None
-        action = self.totals[slot] / self.weights[slot]
-        return StepAction(action, int(self.counts[slot]), int(self.newest[slot]))
+        row = step - self.origin
+        size = 1 if self._replaces else hi - lo + 1
+        return StepAction(self.totals[row] / self.weights[row], size, spans[hi].stamp)
 
     def release(self, step: int) -> None:
-        """Forget the slot of a step that has been executed."""
-        slot = step % self.capacity
-        self.totals[slot] = 0.0
-        self.weights[slot] = 0.0
-        self.counts[slot] = 0
-        self.newest[slot] = -1
+        """Forget a step that has been executed; slide the window when it passes half."""
+        row = step - self.origin
+        self.totals[row] = 0.0
+        self.weights[row] = 0.0
+        while self.spans and self.spans[0].last <= step:
+            self.spans.popleft()
+        if row + 1 >= self.capacity:  # rows 0..row are done: move the rest to the start
+            live = 2 * self.capacity - row - 1
+            self.totals[:live] = self.totals[row + 1 :]
+            self.weights[:live] = self.weights[row + 1 :]
+            self.totals[live:] = 0.0
+            self.weights[live:] = 0.0
+            self.origin = step + 1
 
     def leftover(self, step: int) -> np.ndarray:
         """The planned actions for ``step, step+1, ...`` up to the first gap."""

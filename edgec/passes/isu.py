@@ -15,7 +15,6 @@ graph outputs one right before them, so the model keeps its interface. An op wit
 
 from __future__ import annotations
 
-import dataclasses
 import itertools
 import math
 from collections import Counter
@@ -225,12 +224,10 @@ class ISU(Pass):
 
             model = eir.infer_shapes(model)
             if _missing_shapes(model.graph):
-                from edgec.passes.simplify import Simplify
-
-                # onnxsim takes a size threshold below 2 GB
-                result = Simplify().run(model, dataclasses.replace(ctx, byte_budget=min(ctx.byte_budget, 2**30)))
-                diagnostics.extend(result.diagnostics)
-                model = result.model
+                try:
+                    _shapes_from_onnxruntime(model)
+                except Exception as exc:  # noqa: BLE001 - then the ops without shapes stay as they are
+                    diagnostics.append(Diagnostic("warning", f"shapes not all static, and onnxruntime could not run the model to find them: {exc}", self.name))
         before = count_non4d(model)
         opset = model.opset_imports.get("", model.opset_imports.get("ai.onnx", 1))
         if opset < 5:  # Reshape took its shape as an attribute
@@ -272,6 +269,34 @@ def _stats(
         "rewritten": dict(sorted(rewritten.items())),
         "kept": dict(sorted(kept.items())),
     }
+
+
+def _shapes_from_onnxruntime(model: ir.Model) -> None:
+    """Give every computed tensor the shape it has in one onnxruntime run on random
+    inputs (exact for the static-shape, batch-1 models ISU is for)."""
+    import onnx
+
+    from edgec import ir as eir
+
+    missing = {
+        v.name: v for node in model.graph for v in node.outputs
+        if v.name and isinstance(v.type, ir.TensorType) and _static_shape(v) is None and not v.is_graph_output()
+    }
+    if not missing:
+        return
+    proto = ir.to_proto(model)
+    for name, value in missing.items():
+        proto.graph.output.append(onnx.helper.make_tensor_value_info(name, int(value.dtype), None))
+    import onnxruntime as ort
+
+    options = ort.SessionOptions()
+    options.log_severity_level = 3
+    options.graph_optimization_level = ort.GraphOptimizationLevel.ORT_DISABLE_ALL
+    session = ort.InferenceSession(proto.SerializeToString(), options, providers=["CPUExecutionProvider"])
+    outputs = eir.run_model(session, eir.random_inputs(session))
+    for name, value in missing.items():
+        if name in outputs:
+            value.shape = ir.Shape(np.asarray(outputs[name]).shape)
 
 
 def _missing_shapes(graph: ir.Graph) -> bool:

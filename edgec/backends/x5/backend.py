@@ -216,7 +216,7 @@ class X5Backend:
             f"edgec/backends/x5/hardware.json, fit in docs/x5-cost-model.md), not a measurement",
             f"BPU ops are costed as {self.dtype} and executed in float: the quantization pass is not "
             f"in the pipeline yet",
-            f"model: {model_macs(model) / 1e9:.3f} GMACs, {param_count(model) / 1e6:.2f} M parameters",
+            f"model: {model_macs(model) / 1e6:,.1f} MMACs, {param_count(model):,} parameters",
         ]
         if ctx.calibration == "random":
             report.notes.append("calibration 'random': accepted; no quantization runs yet, so it has no effect")

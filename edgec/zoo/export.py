@@ -299,7 +299,14 @@ ZOO: dict[str, Callable[..., ModelSpec]] = {n: _builder(n) for n in _ENTRIES}
 
 # --------------------------------------------------------------------------- export
 
-_QUIET = [r".*legacy TorchScript-based ONNX export.*", r".*The feature will be removed.*"]
+# Export is at fixed shapes on purpose: the tracer's "might not generalize" notes and the
+# LSTM batch-size note say nothing new, and the TorchScript exporter's deprecation notice
+# is known (exporter="dynamo" is the alternative).
+_QUIET = [
+    r".*legacy TorchScript-based ONNX export.*",
+    r".*The feature will be removed.*",
+    r".*Exporting a model to ONNX with a batch_size other than 1.*",
+]
 
 
 def _torch_export(spec: ModelSpec, path: Path, opset: int, exporter: str) -> None:
@@ -309,11 +316,20 @@ def _torch_export(spec: ModelSpec, path: Path, opset: int, exporter: str) -> Non
     with torch.enable_grad(), warnings.catch_warnings():
         for pattern in _QUIET:
             warnings.filterwarnings("ignore", message=pattern)
+        warnings.filterwarnings("ignore", category=torch.jit.TracerWarning)
         kw = dict(opset_version=opset, input_names=spec.input_names, output_names=spec.output_names)
         if exporter == "torchscript":
             torch.onnx.export(spec.module, args, str(path), dynamo=False, do_constant_folding=True, **kw)
         elif exporter == "dynamo":
             torch.onnx.export(spec.module, args, str(path), dynamo=True, external_data=False, verbose=False, **kw)
+            import onnx
+
+            got = {o.domain or "ai.onnx": o.version for o in onnx.load(str(path), load_external_data=False).opset_import}
+            if got.get("ai.onnx") != opset:  # its version converter gives up silently (e.g. Mish < 18)
+                raise OptionError(
+                    f"{spec.name}: the dynamo exporter produced opset {got.get('ai.onnx')}, not {opset}; "
+                    "ask for that opset or use exporter='torchscript'"
+                )
         else:
             raise OptionError(f"unknown exporter {exporter!r}; available: dynamo, torchscript")
 

@@ -193,6 +193,14 @@ def test_bad_names_and_options():
         example_inputs("act", heads=7)  # 512 does not divide by 7
 
 
+def test_dynamo_exporter_also_works(tmp_path):
+    path = export_onnx("mlp_policy", tmp_path / "m.onnx", exporter="dynamo", hidden=16)
+    model = onnx.load(str(path))
+    assert model.opset_import[0].version == 17 and [i.name for i in model.graph.input] == ["obs"]
+    with pytest.raises(OptionError, match="exporter"):
+        export_onnx("mlp_policy", tmp_path / "n.onnx", exporter="jit")
+
+
 # ---------------------------------------------------------------- the default ACT
 
 

@@ -386,6 +386,7 @@ class _Rewriter:
 
     def run(self) -> None:
         self.graph.sort()
+        self.prefer = self._preferences()
         for node in list(self.graph):
             self.anchor = node
             self.rule_name = node.op_type
@@ -409,6 +410,51 @@ class _Rewriter:
             self.replaced.append(node)
             self.rewritten[node.op_type] += 1
         self.finish()
+
+    def _preferences(self) -> dict[ir.Value, Layout]:
+        """Layouts the consumers of a value want, where that is not the default: a 1D
+        conv's [N, C, L] input as [N, C, 1, L], and through elementwise ops and Concat
+        back to the values they are computed from, so no Reshape goes between them."""
+        prefer: dict[ir.Value, Layout] = {}
+
+        def want(value: ir.Value | None, groups: Sequence[int]) -> None:
+            shape = _static_shape(value)
+            if value is None or shape is None or value in prefer or value in self.constant:
+                return
+            if len(groups) == len(shape) and Layout(shape, tuple(groups)).dims != default_layout(shape).dims:
+                prefer[value] = Layout(shape, tuple(groups))
+
+        for node in reversed(list(self.graph)):
+            op = node.op_type
+            if not node.inputs or node.domain not in ("", "ai.onnx"):
+                continue
+            x, out = node.inputs[0], node.outputs[0] if node.outputs else None
+            rank = len(_static_shape(x) or ())
+            if op in CHANNEL_FIRST and rank == 3:
+                want(x, (0, 1, 3))
+            elif op == "BatchNormalization" and rank == 2:
+                want(x, (0, 1))
+            elif out in prefer and op in ELEMENTWISE:
+                out_layout = prefer[out]
+                data = [0] if op in _FIRST_INPUT_ONLY else range(len(node.inputs))
+                for i in data:
+                    value = node.inputs[i]
+                    shape = _static_shape(value)
+                    if shape is None or len(shape) > len(out_layout.shape):
+                        continue
+                    groups = out_layout.groups[len(out_layout.shape) - len(shape):]
+                    layout = Layout(shape, groups)
+                    if all(d in (1, full) for d, full in zip(layout.dims, out_layout.dims)):
+                        want(value, groups)
+            elif out in prefer and op in ("Concat", "Identity"):
+                for value in node.inputs:
+                    if value is not None and len(_static_shape(value) or ()) == len(prefer[out].shape):
+                        want(value, prefer[out].groups)
+        return prefer
+
+    def preferred(self, value: ir.Value) -> Layout:
+        """The layout ``value``'s consumers want (its default one unless they say)."""
+        return self.prefer.get(value) or default_layout(self.shape(value))
 
     def _check_static(self, node: ir.Node) -> None:
         for value in (*node.inputs, *node.outputs):
@@ -654,7 +700,8 @@ class _Rewriter:
         data = [i for i in data if node.inputs[i] is not None]
         if self.opset < 7 and any(self.shape(node.inputs[i]) != out_shape for i in data):
             raise _Unsupported("opset < 7 broadcasting (the broadcast/axis attributes) has no 4D form here")
-        candidates = [
+        candidates = [self.prefer[out]] if out in self.prefer else []
+        candidates += [
             self.four[node.inputs[i]][1] for i in data
             if node.inputs[i] in self.four and self.shape(node.inputs[i]) == out_shape
         ] + [default_layout(out_shape)]
@@ -791,12 +838,12 @@ class _Rewriter:
         shape, out_shape = self.shape(x), self.shape(out)
         perm = self._attr(node, "perm", None)
         perm = list(perm) if perm is not None else list(reversed(range(len(shape))))
-        best: tuple[tuple[int, int], Layout, Dims, Layout] | None = None
+        best: tuple[tuple[int, int, int], Layout, Dims, Layout] | None = None
         for in_layout in (self.layout(x), default_layout(shape)):
             for perm4, out_layout in _transposes_in_4d(in_layout, perm, out_shape):
                 key = (
                     0 if in_layout == self.layout(x) else 1,
-                    0 if out_layout.dims == default_layout(out_shape).dims else 1,
+                    0 if out_layout.dims == self.preferred(out).dims else 1,
                     0 if perm4 == tuple(range(RANK)) else 1,
                 )
                 if best is None or key < best[0]:
@@ -816,14 +863,19 @@ class _Rewriter:
         out_shape = self.shape(out)
         in_dims = self.layout(x).dims
         same = layout_for_dims(out_shape, in_dims)
-        preferred = default_layout(out_shape)
-        layout = same if same is not None and (not same.merged or preferred.merged) else preferred
+        preferred = self.preferred(out)
+        if out in self.prefer:
+            layout = preferred
+        else:
+            layout = same if same is not None and (not same.merged or preferred.merged) else preferred
         self.set_out(out, self.as4d(x, layout.dims), layout)
 
     def _axis_ops_layout(self, values: Sequence[ir.Value], axes: Sequence[int], prefer: ir.Value) -> tuple[int, ...]:
         """Groups usable by every value in ``values`` (same rank) with each of ``axes`` alone
-        in its 4D axis: ``prefer``'s current layout if it works, else the default one."""
-        for candidate in (self.layout(prefer), default_layout(self.shape(prefer))):
+        in its 4D axis: what the last of ``values`` (the output) is wanted in, else
+        ``prefer``'s current layout, else the default one."""
+        wanted = [self.prefer[values[-1]]] if values[-1] in self.prefer else []
+        for candidate in (*wanted, self.layout(prefer), default_layout(self.shape(prefer))):
             layouts = [Layout(self.shape(v), candidate.groups) for v in values]
             if all(lay.axis(a) is not None for lay in layouts for a in axes):
                 return candidate.groups

@@ -16,6 +16,7 @@ from __future__ import annotations
 
 import heapq
 import math
+import os
 import queue
 import threading
 import time
@@ -296,7 +297,10 @@ class WallClock:
     overrun and the next deadline moves to the next slot on the grid. The last
     ``spin_s`` before a deadline is busy-waited for precision. A stalled job is left
     to finish on its thread while a fresh worker takes new jobs (at most
-    ``max_stalled`` such threads).
+    ``max_stalled`` such threads). ``realtime_priority`` (1..99, Linux) runs the loop
+    thread under SCHED_FIFO, as real robot loops do, so other processes cannot delay
+    it; where that is not permitted the loop runs at normal priority and
+    ``priority_error`` says why.
     """
 
     def __init__(
@@ -305,12 +309,16 @@ class WallClock:
         spin_s: float = 0.0005,
         max_stalled: int = 2,
         expected_latency_s: float | None = None,
+        realtime_priority: int | None = None,
     ) -> None:
         if period_s <= 0:
             raise RuntimeConfigError(f"WallClock period_s must be > 0, got {period_s}")
         self.period_s, self.spin_s, self.max_stalled = period_s, spin_s, max_stalled
         self.expected_latency_s = expected_latency_s
+        self.realtime_priority = realtime_priority
+        self.priority_error: str | None = None
         self._worker: _Worker | None = None
+        self._saved_policy: tuple[int, os.sched_param] | None = None
 
     def start(self) -> None:
         self.close()
@@ -318,7 +326,17 @@ class WallClock:
         self._stalled: list[_Worker] = []
         self._worker = _Worker(self._results)
         self._worker.start()
+        if self.realtime_priority is not None:
+            self._raise_priority(self.realtime_priority)
         self._deadline = time.perf_counter() + self.period_s
+
+    def _raise_priority(self, priority: int) -> None:
+        try:  # pid 0: the calling thread (the loop's), not the inference worker
+            self._saved_policy = (os.sched_getscheduler(0), os.sched_getparam(0))
+            os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(priority))
+        except (AttributeError, OSError) as exc:
+            self._saved_policy = None
+            self.priority_error = f"SCHED_FIFO {priority} not set: {exc}"
 
     def begin_steps(self) -> None:
         self._deadline = time.perf_counter() + self.period_s
@@ -389,3 +407,7 @@ class WallClock:
         if self._worker is not None:
             self._worker.jobs.put(None)
             self._worker = None
+        if self._saved_policy is not None:
+            policy, param = self._saved_policy
+            os.sched_setscheduler(0, policy, param)
+            self._saved_policy = None

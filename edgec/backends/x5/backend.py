@@ -192,7 +192,8 @@ class X5Backend:
             },
             transfers={
                 "count": len(estimate.transfers),
-                "bytes": sum(t.nbytes for t in estimate.transfers),
+                "bytes": 4 * sum(t.elements for t in estimate.transfers),  # the fp32 tensors crossing
+                "converted_bytes": sum(t.nbytes for t in estimate.transfers),  # read + written by the CPU
                 "ms": breakdown["transfers"],
                 "io_conversions": len(estimate.io),
                 "io_ms": breakdown["quantize"],

@@ -20,7 +20,7 @@ import math
 from collections import Counter
 from collections.abc import Callable, Iterable, Sequence
 from dataclasses import dataclass
-from typing import Any, ClassVar
+from typing import Any, ClassVar, Literal
 
 import numpy as np
 import onnx_ir as ir
@@ -197,10 +197,14 @@ def count_non4d(model: ir.Model) -> list[tuple[str, Dims | None, str | None]]:
 class ISUOptions:
     """``presimplify``: when shapes are not all static, run shape inference first, and
     the simplify pass if that is not enough (ISU needs static shapes). ``fold_reshapes``: merge
-    Reshape chains and drop Reshapes that change nothing, after the rewrite."""
+    Reshape chains and drop Reshapes that change nothing, after the rewrite.
+    ``linear``: a fully connected layer on one row (Gemm [1, K] x [K, N], a joint
+    vector's projection) as a 4D MatMul [1, 1, 1, K] x [1, 1, K, N] (``matmul``) or as
+    a 1x1 Conv on [1, K, 1, 1] (``conv``, the form the X5 BPU maps Gemm to)."""
 
     presimplify: bool = True
     fold_reshapes: bool = True
+    linear: Literal["matmul", "conv"] = "matmul"
 
 
 class ISU(Pass):
@@ -235,7 +239,7 @@ class ISU(Pass):
             diagnostics.append(Diagnostic("warning", f"opset {opset} is older than 5: ISU left the model as it was", self.name))
             ctx.analyses[self.name] = stats
             return PassResult(model, False, stats, diagnostics)
-        rewriter = _Rewriter(model.graph, opset)
+        rewriter = _Rewriter(model.graph, opset, options.linear)
         rewriter.run()
         if options.fold_reshapes:
             _fold_reshapes(model.graph)
@@ -348,9 +352,10 @@ class _Rewriter:
     back to the original shapes and removes them.
     """
 
-    def __init__(self, graph: ir.Graph, opset: int) -> None:
+    def __init__(self, graph: ir.Graph, opset: int, linear: str = "matmul") -> None:
         self.graph = graph
         self.opset = opset
+        self.linear = linear
         self.four: dict[ir.Value, tuple[ir.Value, Layout]] = {}
         self.cache: dict[tuple[ir.Value, Dims], ir.Value] = {}
         self.shape_consts: dict[Dims, ir.Value] = {}
@@ -734,10 +739,31 @@ class _Rewriter:
                 )
         return layout
 
+    def _linear_as_conv(self, node: ir.Node, a: ir.Value, weight: np.ndarray, bias: np.ndarray | None) -> bool:
+        """``linear="conv"``: one row times a constant [K, N] weight as a 1x1 Conv on
+        [1, K, 1, 1], the BPU's own form of a fully connected layer. False if it does not apply."""
+        out = node.outputs[0]
+        if self.linear != "conv" or math.prod(self.shape(a)) != weight.shape[0]:
+            return False
+        k, n = weight.shape
+        out_layout = layout_for_dims(self.shape(out), (1, n, 1, 1))
+        if out_layout is None:
+            return False
+        w4 = self.const_value(node.inputs[1], np.ascontiguousarray(weight.T.reshape(n, k, 1, 1)))
+        inputs = [self.as4d(a, (1, k, 1, 1)), w4]
+        if bias is not None:
+            inputs.append(self.const_value(node.inputs[2], np.ascontiguousarray(bias.reshape(n))))
+        (value4,) = self._emit("Conv", inputs, {"kernel_shape": [1, 1]}, [(1, n, 1, 1)], [out.dtype], rule=f"{node.op_type}_as_conv")
+        self.set_out(out, value4, out_layout)
+        return True
+
     def _matmul(self, node: ir.Node) -> None:
         a, b = node.inputs
         (out,) = node.outputs
         sa, sb, so = self.shape(a), self.shape(b), self.shape(out)
+        weight = self.const_array(b)
+        if weight is not None and weight.ndim == 2 and self._linear_as_conv(node, a, weight, None):
+            return
         if max(len(sa), len(sb)) > RANK:
             raise _Unsupported(f"MatMul of rank {max(len(sa), len(sb))} (batch axes beyond two)")
         la = default_layout(sa) if len(sa) >= 2 else Layout(sa, (3,))
@@ -764,6 +790,13 @@ class _Rewriter:
         m, k = (sa[1], sa[0]) if trans_a else sa
         n = sb[0] if trans_b else sb[1]
         dtype = out.dtype
+        weight, bias = self.const_array(b), self.const_array(c)
+        if m == 1 and weight is not None and (c is None or bias is not None):
+            weight = (weight.T if trans_b else weight) * np.asarray(alpha, weight.dtype)
+            if bias is not None:
+                bias = np.broadcast_to(bias * np.asarray(beta, bias.dtype), (1, n)).astype(bias.dtype)
+            if self._linear_as_conv(node, a, weight.astype(weight.dtype), bias):
+                return
         a4 = self.as4d(a, (1, 1, *sa))
         if trans_a:
             (a4,) = self._emit("Transpose", [a4], {"perm": [0, 1, 3, 2]}, [(1, 1, m, k)], [dtype])
@@ -823,14 +856,29 @@ class _Rewriter:
         if any(len(self.shape(p)) > rank - axis for p in params):
             raise _Unsupported("scale or bias has more axes than the normalized shape")
 
-        def fits(layout: Layout) -> bool:  # the normalized axes are the last 4D axes, unmerged
-            q = RANK - (rank - axis)
-            rows_ok = math.prod(layout.dims[:q]) == math.prod(shape[:axis]) if q >= 0 else False
-            return rows_ok and layout.groups[axis:] == tuple(range(q, RANK))
+        constant = all(self.const_array(p) is not None for p in params)
 
-        layout = self._data_layout(x, fits)
+        def new_axis(layout: Layout) -> int | None:
+            """The 4D axis from which the normalized axes run; with the trailing axes
+            unmerged the parameters broadcast as they are, else they must be constants
+            (reshaped to the 4D normalized shape)."""
+            q = RANK - (rank - axis)
+            if q >= 0 and math.prod(layout.dims[:q]) == math.prod(shape[:axis]):
+                if layout.groups[axis:] == tuple(range(q, RANK)):
+                    return q
+            q = _split_axis(layout, axis)
+            return q if constant and q is not None else None
+
+        layout = self._data_layout(x, lambda lay: new_axis(lay) is not None)
+        q = new_axis(layout)
         inputs = [self.as4d(x, layout.dims), *node.inputs[1:]]
-        (value4,) = self._emit_like(node, inputs, [layout.dims], override={"axis": RANK - (rank - axis)})
+        if q != RANK - (rank - axis):  # parameters as constants of the 4D normalized shape
+            normalized = shape[axis:]
+            for i, p in enumerate(node.inputs[1:], start=1):
+                if p is not None:
+                    array = np.broadcast_to(self.const_array(p), normalized).reshape(layout.dims[q:])
+                    inputs[i] = self.const_value(p, np.ascontiguousarray(array))
+        (value4,) = self._emit_like(node, inputs, [layout.dims], override={"axis": q})
         self.set_out(out, value4, layout)
 
     def _transpose(self, node: ir.Node) -> None:

@@ -285,6 +285,57 @@ def test_conv1d_and_convtranspose1d_run_as_2d_convs_on_nc1l():
     assert result.stats["non4d_after"] == 0
 
 
+def test_groupnorm_between_1d_convs_needs_only_its_own_reshapes():
+    """torch's GroupNorm export: [N, C, L] -> [N, G, C/G * L] -> InstanceNorm -> back ->
+    affine -> Mish; the convs' [N, C, 1, L] layout is carried through all of it."""
+    model = parse(
+        f"""{OPSET}
+        g (float[1, 8, 16] x) => (float[1, 8, 16] y) {{
+            h = Conv <kernel_shape = [3], pads = [1, 1]> (x, w)
+            grouped = Reshape (h, s3)
+            norm = InstanceNormalization (grouped, ones, zeros)
+            back = Reshape (norm, s_back)
+            scaled = Mul (back, gamma)
+            shifted = Add (scaled, beta)
+            soft = Softplus (shifted)
+            t = Tanh (soft)
+            mish = Mul (shifted, t)
+            y = Conv <kernel_shape = [1]> (mish, w2)
+        }}""",
+        w=weights(8, 8, 3), s3=np.array([1, 2, 64], np.int64), ones=np.ones(2, np.float32),
+        zeros=np.zeros(2, np.float32), s_back=np.array([1, 8, 16], np.int64), gamma=weights(8, 1),
+        beta=weights(8, 1), w2=weights(8, 8, 1),
+    )
+    out, result = isu(model)
+    reshapes = [tuple(n.outputs[0].shape.dims) for n in nodes_of(out, "Reshape")]
+    # the boundary pair and the two of the group norm itself: nothing else
+    assert sorted(reshapes) == sorted([(1, 8, 1, 16), (1, 2, 1, 64), (1, 8, 1, 16), (1, 8, 16)])
+    assert result.stats["non4d_after"] == 0
+
+
+def test_linear_as_conv_puts_the_features_in_channels():
+    model = parse(
+        f"""{OPSET}
+        g (float[1, 20] obs) => (float[1, 16] y) {{
+            h = Gemm <transB = 1> (obs, w1, b1)
+            n = LayerNormalization (h, gamma, beta)
+            r = Relu (n)
+            y = MatMul (r, w2)
+        }}""",
+        w1=weights(32, 20), b1=weights(32), gamma=weights(32), beta=weights(32), w2=weights(32, 16),
+    )
+    original = eir.model_to_bytes(model)
+    result, _ = run_pass(ISU(), model, linear="conv")
+    out = result.model
+    assert_same_outputs(original, out)
+    assert op_counts(out) == {"Reshape": 2, "Conv": 2, "LayerNormalization": 1, "Relu": 1}
+    conv = nodes_of(out, "Conv")[0]
+    assert tuple(conv.inputs[0].shape.dims) == (1, 20, 1, 1) and tuple(conv.inputs[1].shape.dims) == (32, 20, 1, 1)
+    (norm,) = nodes_of(out, "LayerNormalization")
+    assert norm.attributes["axis"].as_int() == 1 and tuple(norm.inputs[1].shape.dims) == (32, 1, 1)
+    assert result.stats["non4d_after"] == 0
+
+
 def test_broadcasting_elementwise_with_constants_and_scalars():
     model = parse(
         f"""{OPSET}
@@ -475,6 +526,10 @@ def test_zoo_policies_become_all_4d_with_the_same_outputs(zoo_model, name, overr
     assert stats["non4d_before"] > 0
     assert stats["non4d_after"] == 0, stats["non4d_remaining"]
     print(f"{name}: non4d {stats['non4d_before']} -> {stats['non4d_after']}, rewritten {stats['rewritten']}")
+    if name in ("mlp_policy", "unet1d"):  # the fully connected layers as 1x1 convs
+        result, _ = run_pass(ISU(), eir.load_model(path), linear="conv")
+        assert_same_outputs(path.read_bytes(), result.model)
+        assert result.stats["non4d_after"] == 0
 
 
 def test_full_size_act_has_no_non4d_tensor_left(zoo_model):

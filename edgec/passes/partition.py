@@ -27,6 +27,7 @@ model changes, except that nodes without a unique name get one (placement is by 
 
 from __future__ import annotations
 
+import contextlib
 import heapq
 import itertools
 import math
@@ -59,7 +60,11 @@ class OperatorSupport(Protocol):
         """Whether ``node`` only changes layout and is absorbed next to accelerator ops."""
 
     def is_constant(self, node: ir.Node) -> bool:
-        """Whether ``node`` produces a compile-time constant (copied into every segment)."""
+        """Whether ``node`` produces a compile-time constant (copied into every segment).
+
+        A support may also offer ``scope()``, a context manager the partition holds while
+        it asks (to remember answers while the graph does not change).
+        """
 
 
 # --------------------------------------------------------------------------- results
@@ -101,6 +106,7 @@ class PartitionResult:
     transfers: list[Transfer]
     decisions: list[str] = field(default_factory=list)
     estimated_ms: float | None = None
+    constants: list[str] = field(default_factory=list)  # constant nodes: copied, never transferred
 
     @property
     def bpu_subgraphs(self) -> int:
@@ -484,8 +490,8 @@ def _build_segments(
 ) -> tuple[list[Segment], dict[str, int]]:
     segment_of: dict[int, int] = {id(n): i for i, nodes in enumerate(groups) for n in nodes}
     members: list[list[ir.Node]] = [list(nodes) for nodes in groups]
-    # Attach each Constant node to the segment of its first consumer.
-    for c in view.constants:
+    # Attach each constant node to the segment of its first reader.
+    for c in reversed(view.constants):  # readers before what they read
         targets = [segment_of[id(m)] for v in c.outputs for m in view.constant_readers.get(id(v), ())
                    if id(m) in segment_of]
         if not targets and not members:
@@ -697,8 +703,10 @@ def partition_model(
     both = sorted(set(run_on_cpu) & set(run_on_bpu))
     if both:
         raise OptionError(f"partition: node {both[0]!r} is in both run_on_cpu and run_on_bpu")
-    view = _GraphView.of(graph, support)
-    placement, reasons, diagnostics = place_nodes(view, support, run_on_cpu, run_on_bpu)
+    scope = getattr(support, "scope", None)
+    with scope() if scope is not None else contextlib.nullcontext():
+        view = _GraphView.of(graph, support)
+        placement, reasons, diagnostics = place_nodes(view, support, run_on_cpu, run_on_bpu)
     layout = _layout(view, placement, graph)
     decisions: list[str] = []
     estimated: float | None = None
@@ -707,7 +715,8 @@ def partition_model(
         pinned = set(run_on_bpu) | set(run_on_cpu)
         layout, decisions, estimated = _move_islands(
             view, placement, reasons, layout, costs, graph, pinned, max_island_nodes)
-    result = PartitionResult(layout.placement, reasons, layout.segments, layout.transfers, decisions, estimated)
+    result = PartitionResult(layout.placement, reasons, layout.segments, layout.transfers, decisions, estimated,
+                             [n.name for n in view.constants])
     return result, diagnostics
 
 
@@ -724,6 +733,10 @@ def annotate(model: ir.Model, result: PartitionResult) -> bool:
             n.metadata_props.update(new)
             changed = True
     return changed
+
+
+def _missing_shapes(model: ir.Model) -> bool:
+    return any(v.name and (v.shape is None or v.type is None) for n in model.graph for v in n.outputs)
 
 
 class Partition(Pass):
@@ -753,6 +766,10 @@ class Partition(Pass):
         options = ctx.options_for(self)
         if options.max_island_nodes < 0:
             raise OptionError("partition.max_island_nodes must be >= 0")
+        if _missing_shapes(model):
+            from edgec import ir as eir
+
+            eir.infer_shapes(model)  # placement needs every tensor's rank and size
         support = self.support or getattr(ctx.backend, "op_support", None)
         cost_model = None
         if options.cost_aware:

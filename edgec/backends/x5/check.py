@@ -10,17 +10,29 @@ from typing import Any
 
 import onnx_ir as ir
 
+CONSTANT_NOTE = "constant: folded, copied into each subgraph that reads it"
+
+
+def format_bytes(n: int) -> str:
+    for unit, size in (("GiB", 2**30), ("MiB", 2**20), ("KiB", 2**10)):
+        if n >= size:
+            return f"{n / size:.2f} {unit}"
+    return f"{n} B"
+
 
 def _rows(model: ir.Model, partition: Any) -> list[tuple[str, str, str, str, str]]:
     segment_of = partition.segment_of
+    constants = set(getattr(partition, "constants", ()))
     rows = []
     for node in model.graph:
         unit = partition.placement.get(node.name)
         if unit is None:
             continue
         seg = segment_of.get(node.name)
-        rows.append((node.name, node.op_type, unit.upper(), "" if seg is None else str(seg),
-                     partition.reasons.get(node.name, "") if unit == "cpu" else ""))
+        reason = partition.reasons.get(node.name, "") if unit == "cpu" else ""
+        if node.name in constants:
+            reason = CONSTANT_NOTE
+        rows.append((node.name, node.op_type, unit.upper(), "" if seg is None else str(seg), reason))
     return rows
 
 
@@ -30,7 +42,7 @@ def placement_summary(partition: Any) -> str:
     lines = [
         f"nodes: {units.count('bpu')} on the BPU, {units.count('cpu')} on the CPU; "
         f"BPU subgraphs: {partition.bpu_subgraphs}, CPU subgraphs: {partition.cpu_subgraphs}; "
-        f"transfers: {len(partition.transfers)} ({partition.transfer_bytes / 2**20:.2f} MiB)"
+        f"transfers: {len(partition.transfers)} ({format_bytes(partition.transfer_bytes)})"
     ]
     lines += [f"cost model: {d}" for d in partition.decisions]
     return "\n".join(lines)

@@ -19,6 +19,8 @@ operands) are compiled into the BPU program, so the 4D rule applies to the activ
 
 from __future__ import annotations
 
+import contextlib
+import contextvars
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass, field
 from typing import Any, Literal
@@ -71,13 +73,26 @@ def constraint(source: Source = "vendor") -> Callable[[Callable[[ir.Node], Field
 # --------------------------------------------------------------------------- helpers
 
 
-# Ops that, on constant inputs, give a constant the toolchain folds (no BPU or CPU work).
-FOLDED_ON_CONSTANTS = frozenset({"Constant", "Identity", "Reshape", "Squeeze", "Unsqueeze", "Flatten", "Cast"})
+# Ops never folded: their result is not a function of their inputs.
+NONDETERMINISTIC_OPS = frozenset(
+    {"RandomNormal", "RandomUniform", "RandomNormalLike", "RandomUniformLike", "Multinomial", "Bernoulli", "Dropout"}
+)
+_CONSTANT_MEMO: contextvars.ContextVar[dict[int, bool] | None] = contextvars.ContextVar("x5_constants", default=None)
+
+
+@contextlib.contextmanager
+def constant_scope() -> Iterator[None]:
+    """Remember which nodes are constant while the graph does not change (the partition's run)."""
+    token = _CONSTANT_MEMO.set({})
+    try:
+        yield
+    finally:
+        _CONSTANT_MEMO.reset(token)
 
 
 def is_constant(value: ir.Value | None) -> bool:
     """Whether ``value`` is known when compiling: an initializer, a Constant's output, or
-    a shape op or Cast of such values (what constant folding would remove)."""
+    the output of a node computing on such values only (what constant folding removes)."""
     if value is None:
         return False
     if value.const_value is not None or value.is_initializer():
@@ -86,14 +101,52 @@ def is_constant(value: ir.Value | None) -> bool:
     return producer is not None and is_constant_node(producer)
 
 
-def is_constant_node(node: ir.Node) -> bool:
-    """Whether ``node`` computes a compile-time constant (copied into every subgraph reading it)."""
-    if node.op_type not in FOLDED_ON_CONSTANTS or node.domain not in ("", "ai.onnx"):
+def _foldable_node(node: ir.Node) -> bool:
+    if node.domain not in ("", "ai.onnx") or node.op_type in NONDETERMINISTIC_OPS:
+        return False
+    if any(a.type in (ir.AttributeType.GRAPH, ir.AttributeType.GRAPHS) for a in node.attributes.values()):
         return False
     inputs = [v for v in node.inputs if v is not None]
-    if node.op_type == "Constant":
-        return not inputs
-    return bool(inputs) and all(is_constant(v) for v in inputs)
+    return node.op_type == "Constant" if not inputs else True
+
+
+def is_constant_node(node: ir.Node) -> bool:
+    """Whether ``node`` computes a compile-time constant: a Constant, or a deterministic op
+    whose inputs are all constants. The toolchain folds these; edgec copies them into every
+    subgraph that reads them."""
+    memo = _CONSTANT_MEMO.get()
+    if memo is None:
+        memo = {}
+    stack = [node]
+    while stack:  # iterative: constant chains can be long
+        n = stack[-1]
+        if id(n) in memo:
+            stack.pop()
+            continue
+        if not _foldable_node(n):
+            memo[id(n)] = False
+            stack.pop()
+            continue
+        pending, constant = [], True
+        for v in n.inputs:
+            if v is None or v.const_value is not None or v.is_initializer():
+                continue
+            p = v.producer()
+            if p is None:
+                constant = False
+                break
+            known = memo.get(id(p))
+            if known is None:
+                pending.append(p)
+            elif not known:
+                constant = False
+                break
+        if not constant or not pending:
+            memo[id(n)] = constant
+            stack.pop()
+        else:
+            stack.extend(pending)
+    return memo[id(node)]
 
 
 def activations(node: ir.Node) -> list[ir.Value]:
@@ -298,6 +351,10 @@ def softmax_one_axis(node: ir.Node) -> Fields | None:
 @constraint("edgec")
 def transpose_keeps_batch(node: ir.Node) -> Fields | None:
     """{op} with perm {perm} moves the batch axis, which the BPU's Transpose does not support (perm[0] must be 0): placing on CPU"""
+    x = _input(node, 0)
+    dims = static_dims(x) if x is not None else None
+    if dims is None or len(dims) != 4:
+        return None  # rank_4d reports it
     perm = node.attributes.get_ints("perm", None)
     if perm is None:  # reverse all axes
         return {"perm": "(3, 2, 1, 0)"}
@@ -512,6 +569,9 @@ class X5OperatorSupport:
 
     def is_constant(self, node: ir.Node) -> bool:
         return is_constant_node(node)
+
+    def scope(self) -> contextlib.AbstractContextManager[None]:
+        return constant_scope()
 
 
 X5_SUPPORT = X5OperatorSupport()

@@ -195,8 +195,8 @@ def count_non4d(model: ir.Model) -> list[tuple[str, Dims | None, str | None]]:
 
 @dataclass(frozen=True)
 class ISUOptions:
-    """``presimplify``: when shapes are not all static, run shape inference first, and
-    the simplify pass if that is not enough (ISU needs static shapes). ``fold_reshapes``: merge
+    """``presimplify``: when shapes are not all static, run shape inference first and, if
+    that is not enough, take them from one onnxruntime run (ISU needs static shapes). ``fold_reshapes``: merge
     Reshape chains and drop Reshapes that change nothing, after the rewrite.
     ``linear``: a fully connected layer on one row (Gemm [1, K] x [K, N], a joint
     vector's projection) as a 4D MatMul [1, 1, 1, K] x [1, 1, K, N] (``matmul``) or as
@@ -231,7 +231,8 @@ class ISU(Pass):
                 try:
                     _shapes_from_onnxruntime(model)
                 except Exception as exc:  # noqa: BLE001 - then the ops without shapes stay as they are
-                    diagnostics.append(Diagnostic("warning", f"shapes not all static, and onnxruntime could not run the model to find them: {exc}", self.name))
+                    message = f"shapes are not all static and onnxruntime could not run the model to find them: {exc}"
+                    diagnostics.append(Diagnostic("warning", message, self.name))
         before = count_non4d(model)
         opset = model.opset_imports.get("", model.opset_imports.get("ai.onnx", 1))
         if opset < 5:  # Reshape took its shape as an attribute
@@ -384,7 +385,8 @@ class _Rewriter:
             "Unsqueeze": self._reshape, "Identity": self._identity,
             "Concat": self._concat, "Split": self._split, "Slice": self._slice,
             "Gather": self._gather, "ArgMax": self._argmax, "ArgMin": self._argmax,
-            "Shape": self._shape, "Size": self._shape, "Pad": self._pad, "Expand": self._expand, "Tile": self._tile, "CumSum": self._cumsum,
+            "Shape": self._shape, "Size": self._shape, "Pad": self._pad, "Expand": self._expand,
+            "Tile": self._tile, "CumSum": self._cumsum,
         })
 
     # ------------------------------------------------------------------ driver
@@ -682,10 +684,8 @@ class _Rewriter:
         if node.op_type == "Size":
             value = np.array(shape.prod(), dtype=np.int64)
         else:
-            rank = len(shape)
-            start = int(self._attr(node, "start", 0))
-            end = int(self._attr(node, "end", rank))
-            value = shape[slice(max(-rank, min(start, rank)), max(-rank, min(end, rank)) if end < rank else None)]
+            end = self._attr(node, "end", None)  # Python slicing clamps as ONNX does
+            value = shape[int(self._attr(node, "start", 0)) : None if end is None else int(end)]
         constant = self._initializer(value, f"{out.name or 'shape'}_value")
         self.constant.add(constant)
         self.constant.add(out)
@@ -792,10 +792,10 @@ class _Rewriter:
         dtype = out.dtype
         weight, bias = self.const_array(b), self.const_array(c)
         if m == 1 and weight is not None and (c is None or bias is not None):
-            weight = (weight.T if trans_b else weight) * np.asarray(alpha, weight.dtype)
+            scaled = (weight.T if trans_b else weight) * np.asarray(alpha, weight.dtype)
             if bias is not None:
-                bias = np.broadcast_to(bias * np.asarray(beta, bias.dtype), (1, n)).astype(bias.dtype)
-            if self._linear_as_conv(node, a, weight.astype(weight.dtype), bias):
+                bias = np.broadcast_to(bias * np.asarray(beta, bias.dtype), (1, n))
+            if self._linear_as_conv(node, a, scaled, bias):
                 return
         a4 = self.as4d(a, (1, 1, *sa))
         if trans_a:

@@ -55,6 +55,9 @@ def test_round_trip_through_simplify(tmp_path, record_property):
         try:
             model = eir.load_model(case.model_path)
             result = Simplify().run(model, PassContext())
+            if result.stats.get("onnxsim_failed"):
+                failures.append(f"{case.name}: onnxsim failed: {result.diagnostics[0].message}")
+                continue
             saved = eir.save_model(result.model, tmp_path / f"{case.name.replace('/', '_')}.onnx")
             reloaded = eir.load_model(saved)
             ok = _matches(_ort_outputs(reloaded, case), case.expected)

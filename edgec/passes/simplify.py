@@ -15,10 +15,18 @@ from edgec.pipeline import Diagnostic, Pass, PassContext, PassResult
 _SIZE_FROM_DATA = {"ConstantOfShape", "Expand", "Tile", "Range", "Resize", "Upsample", "Pad"}
 
 
+# onnxsim would turn a rank-3 MatMul + Add into Reshape -> 2D Gemm -> Reshape. That changes
+# tensor ranks, which is the ISU pass's job, not simplify's: keep them unless asked.
+_GEMM_FUSIONS = ["fuse_matmul_add_bias_into_gemm", "fuse_matmul_add_bias_into_gemm_batched"]
+# onnxsim refuses a folding threshold of 2 GB or more.
+_MAX_FOLD_BYTES = 2**31 - 2**20
+
+
 @dataclass(frozen=True)
 class SimplifyOptions:
     constant_folding: bool = True
     fuse_bn: bool = True
+    fuse_gemm: bool = False
 
 
 class Simplify(Pass):
@@ -38,6 +46,9 @@ class Simplify(Pass):
 
         opts: SimplifyOptions = ctx.options_for(self)
         proto = ir.to_proto(model)
+        # Before IR version 4 every initializer had to be a graph input too; onnx_ir writes
+        # initializers apart, so state the version that allows that.
+        proto.ir_version = max(proto.ir_version, 4)
         inferred = onnx.shape_inference.infer_shapes(_skeleton(proto), strict_mode=False, data_prop=True)
         _check_sizes(inferred, ctx.byte_budget)
         del inferred
@@ -49,11 +60,13 @@ class Simplify(Pass):
                 check_n=0,
                 skip_fuse_bn=not opts.fuse_bn,
                 skip_constant_folding=not opts.constant_folding,
-                tensor_size_threshold=f"{max(1, ctx.byte_budget // 2**20)}MB",
+                skipped_optimizers=None if opts.fuse_gemm else list(_GEMM_FUSIONS),
+                tensor_size_threshold=f"{max(1, min(ctx.byte_budget, _MAX_FOLD_BYTES) // 2**20)}MB",
             )
         except Exception as exc:  # onnxsim rejects some valid models: keep the model as it was
             diagnostics.append(Diagnostic("warning", f"onnxsim could not simplify the model: {exc}", self.name))
-            return PassResult(model, False, {"nodes_before": nodes_before, "nodes_after": nodes_before}, diagnostics)
+            stats = {"nodes_before": nodes_before, "nodes_after": nodes_before, "onnxsim_failed": True}
+            return PassResult(model, False, stats, diagnostics)
         _restore_io(proto, simplified)
         nodes_after = _count_nodes(simplified.graph)
         new_model = ir.serde.deserialize_model(simplified)  # onnxsim leaves the inferred shapes in value_info
@@ -134,7 +147,9 @@ def _restore_io(original: onnx.ModelProto, simplified: onnx.ModelProto) -> None:
     names = [i.name for i in simplified.graph.input]
     if names != [i.name for i in original.graph.input]:
         kept = {i.name for i in simplified.graph.input}
-        missing = [i for i in original.graph.input if i.name not in kept]
+        initializers = {t.name for t in original.graph.initializer}
+        # An input that was also an initializer was a default, folded away: it stays gone.
+        missing = [i for i in original.graph.input if i.name not in kept and i.name not in initializers]
         simplified.graph.input.extend(missing)
         order = {i.name: n for n, i in enumerate(original.graph.input)}
         inputs = sorted(simplified.graph.input, key=lambda i: order.get(i.name, len(order)))

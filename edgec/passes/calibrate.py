@@ -246,7 +246,8 @@ class _NpyMember:
     def __init__(self, archive: zipfile.ZipFile, member: str) -> None:
         self.stream = archive.open(member)
         version = np.lib.format.read_magic(self.stream)
-        shape, fortran, dtype = np.lib.format._read_array_header(self.stream, version)  # noqa: SLF001
+        read_header = np.lib.format.read_array_header_1_0 if version == (1, 0) else np.lib.format.read_array_header_2_0
+        shape, fortran, dtype = read_header(self.stream)
         self.shape, self.dtype, self.fortran = tuple(shape), np.dtype(dtype), fortran
 
     def read(self, shape: tuple[int, ...]) -> np.ndarray:

@@ -1,0 +1,500 @@
+"""Integer execution of BPU segments: the arithmetic the BPU does, emulated exactly.
+
+:class:`IntegerRunner` is a segment runner for :class:`~edgec.backends.x5.segments.SegmentedProgram`
+(``program.run(inputs, runner={"bpu": IntegerRunner(params)})``); it executes each node
+of a BPU segment as :mod:`edgec.passes.quantize` planned it (``QuantParams``):
+
+* values inside a segment are integers (held in float64 arrays) with a scale; a float
+  value entering the segment is quantized (``rint(x / s)`` in float32, round half to
+  even, saturate — what ONNX QuantizeLinear does), one leaving it is dequantized;
+* ``integer`` nodes (Conv, Gemm, MatMul, Add, Sub, Mul, Concat): int16 (or int8) x int16
+  products summed in float64 — exact, since every partial sum is an integer below 2^53
+  for any reduction shorter than 2^23 terms — the int32 bias (``<< shift``) added in the
+  accumulator, an optional fused Relu, then requantization: multiply by
+  ``s_in * s_w[c] / s_out`` (float64), round half to even, saturate to the type.
+  Conv is an im2col + BLAS float64 matrix product (depthwise: a sum of shifted products);
+* ``passthrough`` nodes move integers unchanged (their scale is the input's); they run
+  on the integer values (exact in float32 up to 2^24);
+* ``float`` nodes (Softmax, LayerNormalization, Sigmoid, Div, average pooling, ...) are
+  modelled as the BPU's float/LUT units: dequantize -> the float32 op (the same
+  onnxruntime kernel the oracle runs) -> requantize;
+* nodes the plan leaves float (shape arithmetic, constants) run in onnxruntime in float.
+
+The QDQ model (``quantized.onnx``) computes the same thing with float32 accumulation,
+so the two agree to within one output step on all but a few elements (where float32
+rounding crosses a rounding boundary); ``tests/quant`` checks it per model.
+
+:class:`IntegerSimulator` runs a whole model this way (through its partition's segments,
+or as one BPU segment when no partition ran).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Callable
+
+import numpy as np
+import onnx
+from onnx import helper, numpy_helper
+
+from edgec.errors import BackendError
+from edgec.passes.quantize import NodeQuant, QuantParams, bias_scales, qrange, quantize_weight
+
+__all__ = ["IntegerRunner", "IntegerSimulator", "compare_to_oracle", "conv2d_int"]
+
+
+class _Q:
+    """An integer tensor (float64 holding integers) and its scale."""
+
+    __slots__ = ("q", "scale")
+
+    def __init__(self, q: np.ndarray, scale: float) -> None:
+        self.q, self.scale = q, scale
+
+    def dequantize(self) -> np.ndarray:
+        return (self.q * self.scale).astype(np.float32)
+
+
+def quantize_float(x: np.ndarray, scale: float, dtype: str) -> np.ndarray:
+    """QuantizeLinear's arithmetic: float32 division, round half to even, saturate."""
+    lo, hi = qrange(dtype)
+    q = np.rint(np.asarray(x, np.float32) / np.float32(scale))
+    return np.clip(q, lo, hi, out=q).astype(np.float64)
+
+
+def _requantize(acc: np.ndarray, multiplier: np.ndarray | float, dtype: str, relu: bool) -> np.ndarray:
+    acc *= multiplier
+    np.rint(acc, out=acc)
+    if relu:
+        np.maximum(acc, 0.0, out=acc)
+    lo, hi = qrange(dtype)
+    return np.clip(acc, lo, hi, out=acc)
+
+
+# --------------------------------------------------------------------------- kernels
+
+
+def conv2d_int(x: np.ndarray, w: np.ndarray, *, strides: Sequence[int] = (1, 1), pads: Sequence[int] = (0, 0, 0, 0),
+               dilations: Sequence[int] = (1, 1), group: int = 1) -> np.ndarray:
+    """2D convolution of float64 integer tensors, exact (im2col + float64 GEMM)."""
+    n, c, h, wd = x.shape
+    m, cg, kh, kw = w.shape
+    pt, pl, pb, pr = pads
+    sh, sw = strides
+    dh, dw = dilations
+    if any(pads):
+        x = np.pad(x, ((0, 0), (0, 0), (pt, pb), (pl, pr)))
+    oh = (h + pt + pb - dh * (kh - 1) - 1) // sh + 1
+    ow = (wd + pl + pr - dw * (kw - 1) - 1) // sw + 1
+
+    def window(xs: np.ndarray, i: int, j: int) -> np.ndarray:
+        return xs[:, :, i * dh: i * dh + sh * (oh - 1) + 1: sh, j * dw: j * dw + sw * (ow - 1) + 1: sw]
+
+    if group > 1 and cg == 1 and m == group:  # depthwise
+        out = np.zeros((n, m, oh, ow))
+        for i in range(kh):
+            for j in range(kw):
+                out += window(x, i, j) * w[:, 0, i, j][None, :, None, None]
+        return out
+
+    def im2col(xs: np.ndarray) -> np.ndarray:
+        if kh == kw == 1 and sh == sw == 1:
+            return xs.reshape(n, xs.shape[1], oh * ow)
+        cols = np.empty((n, xs.shape[1], kh, kw, oh, ow))
+        for i in range(kh):
+            for j in range(kw):
+                cols[:, :, i, j] = window(xs, i, j)
+        return cols.reshape(n, xs.shape[1] * kh * kw, oh * ow)
+
+    if group == 1:
+        out = np.matmul(w.reshape(m, -1), im2col(x))
+        return out.reshape(n, m, oh, ow)
+    mg = m // group
+    outs = [np.matmul(w[g * mg:(g + 1) * mg].reshape(mg, -1), im2col(x[:, g * cg:(g + 1) * cg])) for g in range(group)]
+    return np.concatenate(outs, axis=1).reshape(n, m, oh, ow)
+
+
+def _attr(node: onnx.NodeProto, name: str, default: Any = None) -> Any:
+    for a in node.attribute:
+        if a.name == name:
+            return helper.get_attribute_value(a)
+    return default
+
+
+class _NodeSession:
+    """One node run in onnxruntime (float32 ops; also integer values held exactly in float32)."""
+
+    def __init__(self, node: onnx.NodeProto, proto: onnx.ModelProto, constants: Mapping[str, np.ndarray]) -> None:
+        self.node, self.proto, self.constants = node, proto, constants
+        self.session = None
+        self.feeds: list[str] = []
+
+    def _build(self, values: Mapping[str, np.ndarray]) -> None:
+        import onnxruntime as ort
+
+        inputs, inits = [], []
+        seen: set[str] = set()
+        for name in self.node.input:
+            if not name or name in seen:
+                continue
+            seen.add(name)
+            if name in values:
+                v = values[name]
+                inputs.append(helper.make_tensor_value_info(name, helper.np_dtype_to_tensor_dtype(v.dtype), list(v.shape)))
+                self.feeds.append(name)
+            else:
+                inits.append(numpy_helper.from_array(np.asarray(self.constants[name]), name))
+        outputs = [helper.make_empty_tensor_value_info(o) for o in self.node.output if o]
+        graph = helper.make_graph([self.node], "node", inputs, outputs, initializer=inits)
+        model = helper.make_model(graph, opset_imports=list(self.proto.opset_import), ir_version=self.proto.ir_version)
+        model.functions.extend(self.proto.functions)
+        options = ort.SessionOptions()
+        options.log_severity_level = 3
+        options.intra_op_num_threads = 1
+        try:
+            self.session = ort.InferenceSession(model.SerializeToString(), sess_options=options,
+                                                providers=["CPUExecutionProvider"])
+        except Exception as error:  # onnxruntime raises its own types
+            raise BackendError(f"node '{self.node.name}' ({self.node.op_type}): cannot run it: {error}") from error
+
+    def __call__(self, values: Mapping[str, np.ndarray]) -> list[np.ndarray]:
+        if self.session is None:
+            self._build(values)
+        names = [o for o in self.node.output if o]
+        results = self.session.run(names, {k: values[k] for k in self.feeds})
+        return results
+
+
+_SIMPLE_MOVES = {"Reshape", "Transpose", "Flatten", "Squeeze", "Unsqueeze", "Identity", "Relu"}
+
+
+# --------------------------------------------------------------------------- the program of a segment
+
+
+@dataclass
+class _Step:
+    node: onnx.NodeProto
+    run: Callable[[dict[str, Any]], None]
+
+
+class _SegmentProgram:
+    def __init__(self, proto: onnx.ModelProto, params: QuantParams) -> None:
+        self.proto, self.params = proto, params
+        graph = proto.graph
+        self.constants: dict[str, np.ndarray] = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
+        self.steps: list[_Step] = []
+        for node in graph.node:
+            if node.op_type == "Constant" and node.output:
+                self.constants[node.output[0]] = _constant_value(node)
+        fused = {f for nq in params.nodes.values() for f in nq.fused}
+        for node in graph.node:
+            if node.op_type == "Constant" or node.name in fused:
+                continue
+            nq = params.nodes.get(node.name)
+            if nq is None:
+                self.steps.append(_Step(node, self._float_step(node, None)))
+            elif nq.kind == "integer":
+                self.steps.append(_Step(node, self._integer_step(node, nq)))
+            elif nq.kind == "passthrough":
+                self.steps.append(_Step(node, self._passthrough_step(node, nq)))
+            else:
+                self.steps.append(_Step(node, self._float_step(node, nq)))
+
+    # ---------------------------------------------------------------- value access
+
+    def _q(self, env: dict[str, Any], name: str) -> _Q:
+        v = env[name]
+        if isinstance(v, _Q):
+            return v
+        cached = env.get(("q", name))
+        if cached is None:
+            info = self.params.tensors.get(name)
+            if info is None:
+                raise BackendError(f"tensor '{name}' enters a quantized node but has no scale")
+            cached = _Q(quantize_float(v, info["scale"], info["dtype"]), float(info["scale"]))
+            env[("q", name)] = cached
+        return cached
+
+    def _f(self, env: dict[str, Any], name: str) -> np.ndarray:
+        if name in env:
+            v = env[name]
+            return v.dequantize() if isinstance(v, _Q) else v
+        return self.constants[name]
+
+    def _out(self, name: str) -> tuple[float, str]:
+        info = self.params.tensors[name]
+        return float(info["scale"]), str(info["dtype"])
+
+    # ---------------------------------------------------------------- steps
+
+    def _integer_step(self, node: onnx.NodeProto, nq: NodeQuant) -> Callable[[dict[str, Any]], None]:
+        op = node.op_type
+        out_name = nq.outputs[0]
+        s_y, d_y = self._out(out_name)
+        relu = bool(nq.fused)
+        operands: list[Any] = []  # per input: ("data", name) or ("const", int array, scales, axis)
+        for i, name in enumerate(node.input):
+            if not name:
+                operands.append(None)
+                continue
+            if nq.weight is not None and nq.weight["input"] == i:
+                w = quantize_weight(self.constants[name], nq.weight["scales"], nq.weight["axis"], nq.dtype).astype(np.float64)
+                operands.append(("const", w, np.asarray(nq.weight["scales"], np.float64), nq.weight["axis"]))
+            elif str(i) in nq.consts:
+                s = nq.consts[str(i)]
+                qc = quantize_weight(self.constants[name], [s], None, nq.dtype).astype(np.float64)
+                operands.append(("const", qc, np.asarray([s]), None))
+            elif nq.bias is not None and i == 2 and op in ("Conv", "Gemm"):
+                operands.append(("bias", name))
+            else:
+                operands.append(("data", name))
+
+        def value(env: dict[str, Any], i: int) -> tuple[np.ndarray, np.ndarray | float]:
+            kind = operands[i]
+            if kind[0] == "const":
+                return kind[1], kind[2] if kind[3] is not None else float(kind[2][0])
+            qv = self._q(env, kind[1])
+            return qv.q, qv.scale
+
+        bias_int = None
+        if nq.bias is not None:
+            b = self.constants[node.input[2]].astype(np.float64).ravel()
+            bs = bias_scales(self.params, nq, node.input[0], b.size)
+            shift = np.asarray(nq.bias.get("shift") or [0] * b.size, np.float64)
+            b_q = np.clip(np.rint(b / bs), -(2**31 - 1), 2**31 - 1)
+            bias_int = b_q * 2.0**shift  # what the accumulator adds
+
+        if op == "Conv":
+            strides = _attr(node, "strides", [1, 1])
+            pads = _attr(node, "pads", [0, 0, 0, 0])
+            dilations = _attr(node, "dilations", [1, 1])
+            group = _attr(node, "group", 1)
+
+            def run(env: dict[str, Any]) -> None:
+                x, s_x = value(env, 0)
+                w, s_w = value(env, 1)
+                acc = conv2d_int(x, w, strides=strides, pads=pads, dilations=dilations, group=group)
+                if bias_int is not None:
+                    acc += bias_int[None, :, None, None]
+                mult = (s_x * np.asarray(s_w, np.float64) / s_y)
+                mult = mult[None, :, None, None] if np.ndim(mult) else mult
+                env[out_name] = _Q(_requantize(acc, mult, d_y, relu), s_y)
+            return run
+
+        if op in ("Gemm", "MatMul"):
+            trans_a = op == "Gemm" and _attr(node, "transA", 0)
+            trans_b = op == "Gemm" and _attr(node, "transB", 0)
+
+            def run(env: dict[str, Any]) -> None:
+                a, s_a = value(env, 0)
+                b, s_b = value(env, 1)
+                if trans_a:
+                    a = a.T
+                if trans_b:
+                    b = b.T
+                if b.ndim == 2 and a.ndim > 2:  # one BLAS call for every row
+                    acc = np.matmul(a.reshape(-1, a.shape[-1]), b).reshape(*a.shape[:-1], b.shape[-1])
+                else:
+                    acc = np.matmul(a, b)
+                if bias_int is not None:
+                    acc += bias_int
+                s_b = np.asarray(s_b, np.float64)
+                # per-channel weight scales run along the output's last axis
+                mult = float(s_a) * s_b / s_y
+                mult = float(mult.ravel()[0]) if mult.size == 1 else mult.reshape(-1)
+                env[out_name] = _Q(_requantize(acc, mult, d_y, relu), s_y)
+            return run
+
+        if op in ("Add", "Sub", "Mul"):
+            def run(env: dict[str, Any]) -> None:
+                a, s_a = value(env, 0)
+                b, s_b = value(env, 1)
+                if op == "Mul":
+                    acc = a * b
+                    acc = _requantize(acc, float(s_a) * float(s_b) / s_y, d_y, relu)
+                else:
+                    acc = a * (float(s_a) / s_y)
+                    if op == "Add":
+                        acc = acc + b * (float(s_b) / s_y)
+                    else:
+                        acc = acc - b * (float(s_b) / s_y)
+                    acc = _requantize(acc, 1.0, d_y, relu)
+                env[out_name] = _Q(acc, s_y)
+            return run
+
+        if op == "Concat":
+            axis = _attr(node, "axis", 0)
+
+            def run(env: dict[str, Any]) -> None:
+                parts = []
+                for i in range(len(node.input)):
+                    q, s = value(env, i)
+                    parts.append(_requantize(q.copy(), float(s) / s_y, d_y, False))
+                env[out_name] = _Q(np.concatenate(parts, axis=axis), s_y)
+            return run
+        raise BackendError(f"node '{node.name}': no integer kernel for {op}")
+
+    def _passthrough_step(self, node: onnx.NodeProto, nq: NodeQuant) -> Callable[[dict[str, Any]], None]:
+        op = node.op_type
+        data = node.input[0]
+        session = _NodeSession(node, self.proto, self.constants)
+        outs = [o for o in node.output if o]
+
+        def other(env: dict[str, Any], name: str) -> np.ndarray:
+            return self._f(env, name)
+
+        def run(env: dict[str, Any]) -> None:
+            qv = self._q(env, data)
+            if op in _SIMPLE_MOVES:
+                results = [_simple_move(node, qv.q, [other(env, n) for n in node.input[1:] if n])]
+            else:
+                values = {data: qv.q.astype(np.float32)}
+                for n in node.input[1:]:
+                    if n and n in env:
+                        values[n] = other(env, n)
+                results = [r.astype(np.float64) if r.dtype == np.float32 else r for r in session(values)]
+            for name, r in zip(outs, results, strict=True):
+                env[name] = _Q(r, qv.scale) if name in self.params.tensors else r
+        return run
+
+    def _float_step(self, node: onnx.NodeProto, nq: NodeQuant | None) -> Callable[[dict[str, Any]], None]:
+        session = _NodeSession(node, self.proto, self.constants)
+        outs = [o for o in node.output if o]
+        requant = set(nq.outputs) if nq is not None else set()
+
+        def run(env: dict[str, Any]) -> None:
+            values = {n: self._f(env, n) for n in node.input if n and n in env}
+            for name, r in zip(outs, session(values), strict=True):
+                if name in requant:
+                    s, d = self._out(name)
+                    env[name] = _Q(quantize_float(r, s, d), s)
+                else:
+                    env[name] = r
+        return run
+
+    # ---------------------------------------------------------------- run
+
+    def run(self, feeds: Mapping[str, np.ndarray], outputs: Sequence[str]) -> dict[str, np.ndarray]:
+        env: dict[Any, Any] = dict(feeds)
+        for step in self.steps:
+            step.run(env)
+        result = {}
+        for name in outputs:
+            v = env[name] if name in env else self.constants[name]
+            result[name] = v.dequantize() if isinstance(v, _Q) else v
+        return result
+
+
+def _constant_value(node: onnx.NodeProto) -> np.ndarray:
+    for a in node.attribute:
+        if a.name == "value":
+            return numpy_helper.to_array(a.t)
+        if a.name == "value_float":
+            return np.asarray(a.f, np.float32)
+        if a.name == "value_floats":
+            return np.asarray(list(a.floats), np.float32)
+        if a.name == "value_int":
+            return np.asarray(a.i, np.int64)
+        if a.name == "value_ints":
+            return np.asarray(list(a.ints), np.int64)
+    raise BackendError(f"Constant node '{node.name}' has no supported value attribute")
+
+
+def _simple_move(node: onnx.NodeProto, x: np.ndarray, args: list[np.ndarray]) -> np.ndarray:
+    op = node.op_type
+    if op == "Identity":
+        return x
+    if op == "Relu":
+        return np.maximum(x, 0.0)
+    if op == "Transpose":
+        perm = _attr(node, "perm")
+        return np.ascontiguousarray(np.transpose(x, perm))
+    if op == "Reshape":
+        shape = [int(d) for d in args[0]]
+        if not _attr(node, "allowzero", 0):
+            shape = [x.shape[i] if d == 0 else d for i, d in enumerate(shape)]
+        return x.reshape(shape)
+    if op == "Flatten":
+        axis = _attr(node, "axis", 1)
+        axis = axis if axis >= 0 else x.ndim + axis
+        return x.reshape(int(np.prod(x.shape[:axis], dtype=np.int64)), -1)
+    if op == "Squeeze":
+        axes = [int(a) for a in args[0]] if args else _attr(node, "axes")
+        return np.squeeze(x, axis=tuple(axes)) if axes is not None else np.squeeze(x)
+    if op == "Unsqueeze":
+        axes = [int(a) for a in args[0]] if args else list(_attr(node, "axes"))
+        out_rank = x.ndim + len(axes)
+        for a in sorted(a if a >= 0 else a + out_rank for a in axes):
+            x = np.expand_dims(x, a)
+        return x
+    raise AssertionError(op)
+
+
+# --------------------------------------------------------------------------- runner and simulator
+
+
+class IntegerRunner:
+    """A :class:`~edgec.backends.x5.segments.SegmentRunner` executing BPU segments in integers."""
+
+    def __init__(self, params: QuantParams) -> None:
+        self.params = params
+        self._programs: dict[int, tuple[onnx.ModelProto, _SegmentProgram]] = {}
+
+    def program(self, segment: Any) -> _SegmentProgram:
+        key = id(segment.proto)
+        if key not in self._programs:
+            self._programs[key] = (segment.proto, _SegmentProgram(segment.proto, self.params))
+        return self._programs[key][1]
+
+    def __call__(self, segment: Any, feeds: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return self.program(segment).run(feeds, segment.output_names)
+
+
+class IntegerSimulator:
+    """A whole model with its BPU part in integer arithmetic (CPU segments in float32).
+
+    ``partition`` is the partition pass's result; without one the whole model is one
+    BPU segment (nodes the plan does not quantize then run in float).
+    """
+
+    def __init__(self, model: Any, params: QuantParams, partition: Any = None) -> None:
+        from edgec import ir as eir
+        from edgec.backends.x5.segments import SegmentedProgram, SegmentModel
+
+        if isinstance(model, onnx.ModelProto):
+            proto = model
+        else:
+            proto = onnx.load_from_string(eir.model_to_bytes(model))
+        inits = {t.name for t in proto.graph.initializer}
+        inputs = [i.name for i in proto.graph.input if i.name not in inits]
+        outputs = [o.name for o in proto.graph.output]
+        if partition is None:
+            segment = SegmentModel(0, "bpu", proto, inputs, outputs, [n.name for n in proto.graph.node])
+            self.program = SegmentedProgram.from_segments([segment], inputs, outputs)
+        else:
+            self.program = SegmentedProgram(model, partition)
+        self.runner = IntegerRunner(params)
+        self.params = params
+
+    @property
+    def input_names(self) -> list[str]:
+        return list(self.program.input_names)
+
+    def run(self, inputs: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        return self.program.run(inputs, runner={"bpu": self.runner})
+
+
+def compare_to_oracle(sim_outputs: Mapping[str, np.ndarray], oracle_outputs: Mapping[str, np.ndarray],
+                      params: QuantParams) -> dict[str, dict[str, float]]:
+    """Per output: the share of elements within one output step of the oracle, and the max error in steps."""
+    result = {}
+    for name, ref in oracle_outputs.items():
+        ref = np.asarray(ref, np.float64)
+        sim = np.asarray(sim_outputs[name], np.float64)
+        info = params.tensors.get(name)
+        step = float(info["scale"]) if info else max(float(np.abs(ref).max()), 1e-30) / 32767.0
+        diff = np.abs(sim - ref) / step
+        result[name] = {"within_one_step": float(np.mean(diff <= 1.0 + 1e-6)), "max_steps": float(diff.max()),
+                        "step": step, "elements": int(diff.size)}
+    return result

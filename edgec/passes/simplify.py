@@ -8,6 +8,7 @@ import numpy as np
 import onnx
 import onnx_ir as ir
 
+from edgec import ir as eir
 from edgec.errors import BudgetExceededError
 from edgec.pipeline import Diagnostic, Pass, PassContext, PassResult
 
@@ -69,7 +70,7 @@ class Simplify(Pass):
             return PassResult(model, False, stats, diagnostics)
         _restore_io(proto, simplified)
         nodes_after = _count_nodes(simplified.graph)
-        new_model = ir.serde.deserialize_model(simplified)  # onnxsim leaves the inferred shapes in value_info
+        new_model = eir.infer_shapes(ir.serde.deserialize_model(simplified))
         stats = {"nodes_before": nodes_before, "nodes_after": nodes_after}
         return PassResult(new_model, True, stats, diagnostics)
 

@@ -18,6 +18,7 @@ import heapq
 import math
 import os
 import queue
+import sys
 import threading
 import time
 from collections.abc import Callable
@@ -258,14 +259,22 @@ class VirtualClock:
 class _Worker(threading.Thread):
     """Runs inference jobs one at a time; a retired worker exits after its job."""
 
-    def __init__(self, results: queue.Queue) -> None:
+    def __init__(self, results: queue.Queue, priority: int | None = None) -> None:
         super().__init__(name="edgec-inference", daemon=True)
         self.jobs: queue.Queue = queue.Queue()
         self.results = results
         self.busy_with: int | None = None
         self.retired = False
+        self.priority = priority
 
     def run(self) -> None:
+        if self.priority is not None:
+            # below the loop, but above other processes: a worker preempted while it
+            # holds the GIL would otherwise delay the loop thread's wake-up
+            try:
+                os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(self.priority))
+            except (AttributeError, OSError):
+                pass
         while True:
             job = self.jobs.get()
             if job is None:
@@ -299,8 +308,12 @@ class WallClock:
     to finish on its thread while a fresh worker takes new jobs (at most
     ``max_stalled`` such threads). ``realtime_priority`` (1..99, Linux) runs the loop
     thread under SCHED_FIFO, as real robot loops do, so other processes cannot delay
-    it; where that is not permitted the loop runs at normal priority and
-    ``priority_error`` says why.
+    it (the inference worker one level below), and shortens CPython's GIL switch
+    interval to ``switch_interval_s`` while it runs (a thread waiting for the GIL
+    otherwise waits up to 5 ms); where SCHED_FIFO is not permitted the loop runs at
+    normal priority and ``priority_error`` says why. A step counts as overrun
+    when its work ends past the deadline or when the loop wakes more than
+    ``late_tolerance_s`` (default a tenth of the period) after it.
     """
 
     def __init__(
@@ -310,13 +323,19 @@ class WallClock:
         max_stalled: int = 2,
         expected_latency_s: float | None = None,
         realtime_priority: int | None = None,
+        late_tolerance_s: float | None = None,
+        switch_interval_s: float = 0.0005,
     ) -> None:
         if period_s <= 0:
             raise RuntimeConfigError(f"WallClock period_s must be > 0, got {period_s}")
+        if realtime_priority is not None and not 2 <= realtime_priority <= 99:
+            raise RuntimeConfigError(f"realtime_priority must be in 2..99, got {realtime_priority}")
+        self.late_tolerance_s = period_s / 10 if late_tolerance_s is None else late_tolerance_s
         self.period_s, self.spin_s, self.max_stalled = period_s, spin_s, max_stalled
         self.expected_latency_s = expected_latency_s
-        self.realtime_priority = realtime_priority
+        self.realtime_priority, self.switch_interval_s = realtime_priority, switch_interval_s
         self.priority_error: str | None = None
+        self._saved_switch: float | None = None
         self._worker: _Worker | None = None
         self._saved_policy: tuple[int, os.sched_param] | None = None
 
@@ -324,10 +343,11 @@ class WallClock:
         self.close()
         self._results: queue.Queue = queue.Queue()
         self._stalled: list[_Worker] = []
-        self._worker = _Worker(self._results)
-        self._worker.start()
+        self._worker = self._new_worker()
         if self.realtime_priority is not None:
             self._raise_priority(self.realtime_priority)
+            self._saved_switch = sys.getswitchinterval()
+            sys.setswitchinterval(self.switch_interval_s)
         self._deadline = time.perf_counter() + self.period_s
 
     def _raise_priority(self, priority: int) -> None:
@@ -375,9 +395,14 @@ class WallClock:
         worker.retired = True
         worker.jobs.put(None)
         self._stalled.append(worker)
-        self._worker = _Worker(self._results)
-        self._worker.start()
+        self._worker = self._new_worker()
         return True
+
+    def _new_worker(self) -> _Worker:
+        priority = None if self.realtime_priority is None else self.realtime_priority - 1
+        worker = _Worker(self._results, priority)
+        worker.start()
+        return worker
 
     def communicate(self, send: Callable[[], None]) -> float:
         t0 = time.perf_counter()
@@ -395,8 +420,10 @@ class WallClock:
             time.sleep(coarse)
         while time.perf_counter() < self._deadline:
             pass
+        woke = time.perf_counter()
+        overrun = overrun or woke - self._deadline > self.late_tolerance_s
         self._deadline += self.period_s
-        return time.perf_counter() - t0, overrun
+        return woke - t0, overrun
 
     def expected_delay_steps(self) -> int | None:
         if self.expected_latency_s is None:
@@ -407,6 +434,9 @@ class WallClock:
         if self._worker is not None:
             self._worker.jobs.put(None)
             self._worker = None
+        if self._saved_switch is not None:
+            sys.setswitchinterval(self._saved_switch)
+            self._saved_switch = None
         if self._saved_policy is not None:
             policy, param = self._saved_policy
             os.sched_setscheduler(0, policy, param)

@@ -143,6 +143,9 @@ class ControlLoop:
             a.total_s = b.start_s - a.start_s
         if records:
             records[-1].total_s = end - records[-1].start_s
+        for p in self._predictions:  # t1, t2 belong to the step that launched them
+            if p.stamp < len(records) and p.t1_s is not None and not p.warmup:
+                records[p.stamp].t1_s, records[p.stamp].t2_s = p.t1_s, p.t2_s
         dim = next((len(a) for a in executed if a is not None), 0)
         actions = np.array([a if a is not None else np.full(dim, np.nan) for a in executed]).reshape(
             len(executed), dim

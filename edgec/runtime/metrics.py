@@ -31,6 +31,8 @@ class StepRecord:
     t3_s: float  # communicate
     t4_s: float  # execute
     total_s: float = 0.0  # start of this step to start of the next
+    t1_s: float | None = None  # observe, of the prediction launched at this step
+    t2_s: float | None = None  # predict, of the prediction launched at this step
     ensemble_size: int = 0
     newest_stamp: int = -1  # newest chunk in the executed action (-1: safe action)
     underrun: bool = False

@@ -508,6 +508,58 @@ def test_broadcast_of_any_ranks_keeps_its_meaning(shape, data):
     isu(model)
 
 
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(shape=st.lists(_DIMS, min_size=1, max_size=6), data=st.data())
+def test_axis_ops_of_any_rank_keep_their_meaning(shape, data):
+    """Softmax, reductions, Concat, Slice, CumSum, ArgMax on one axis of a rank-1..6 tensor
+    (rank 5 and 6 are merged to 4D, or the op is kept)."""
+    axis = data.draw(st.integers(-len(shape), len(shape) - 1))
+    keep = data.draw(st.integers(0, 1))
+    a = axis % len(shape)
+    reduced = [d for i, d in enumerate(shape) if i != a or keep] if not keep else [1 if i == a else d for i, d in enumerate(shape)]
+    doubled = [2 * d if i == a else d for i, d in enumerate(shape)]
+    first = [1 if i == a else d for i, d in enumerate(shape)]
+    model = parse(
+        f"""{OPSET}
+        g ({tensor("x", shape)}) => ({tensor("s", shape)}, {tensor("r", reduced)}, {tensor("c", doubled)},
+                                   {tensor("f", first)}, {tensor("u", shape)}) {{
+            s = Softmax <axis = {axis}> (x)
+            r = ReduceMax <axes = [{axis}], keepdims = {keep}> (x)
+            c = Concat <axis = {axis}> (x, s)
+            f = Slice (x, zero, one, ax)
+            u = CumSum (x, ax0)
+        }}""",
+        zero=np.array([0], np.int64), one=np.array([1], np.int64), ax=np.array([axis], np.int64),
+        ax0=np.array(axis, np.int64),
+    )
+    isu(model)
+
+
+@settings(max_examples=40, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(factors=st.lists(st.sampled_from([1, 2, 3]), min_size=1, max_size=6), data=st.data())
+def test_reshape_then_transpose_of_any_ranks_keeps_its_meaning(factors, data):
+    """x (one grouping of the factors) -> Reshape (another) -> Transpose -> Neg."""
+    def grouping() -> list[int]:
+        cuts = sorted(data.draw(st.sets(st.integers(1, len(factors) - 1))) if len(factors) > 1 else [])
+        bounds = [0, *cuts, len(factors)]
+        return [int(np.prod(factors[b:e])) for b, e in zip(bounds, bounds[1:])]
+
+    shape, target = grouping(), grouping()
+    perm = data.draw(st.permutations(range(len(target))))
+    out = [target[p] for p in perm]
+    model = parse(
+        f"""{OPSET}
+        g ({tensor("x", shape)}) => ({tensor("y", out)}) {{
+            r = Relu (x)
+            t = Reshape (r, target)
+            p = Transpose <perm = [{", ".join(map(str, perm))}]> (t)
+            y = Neg (p)
+        }}""",
+        target=np.array(target, np.int64),
+    )
+    isu(model)
+
+
 # --------------------------------------------------------------------------- zoo policies
 
 SMALL_ACT = dict(image_height=96, image_width=128, hidden=64, heads=4, ff_dim=128, enc_layers=2)

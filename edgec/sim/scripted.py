@@ -257,10 +257,16 @@ class InsertionExpert(Expert):
 
     name = "insertion"
     #: Weld point above the object centre at the grasp.
-    grasp_depth = -0.005
+    grasp_depth = 0.015
+    #: Gripper pitch (degrees down) of both arms.
+    pitch = 60.0
+    #: Gains of the orientation servos (peg onto the socket's axis; socket kept level).
+    rot_gain = 0.03
+    level_gain = 0.03
     #: Peg centre ahead of the socket centre along the socket axis: lined up, then pushed
     #: in (0.12 would be end to end; the pin's end is 2 cm inside the socket's mouth).
-    approach = 0.16
+    approach = 0.18
+    mouth = 0.15
     inserted = 0.085
 
     def __init__(self, obs0: dict):
@@ -269,8 +275,8 @@ class InsertionExpert(Expert):
         state = np.asarray(obs0["env_state"], dtype=np.float64)
         peg, socket = state[:3].copy(), state[7:10].copy()
         peg[2], socket[2] = 0.01, 0.022  # resting heights (both are spawned at 5 cm)
-        pick_left = quat_mul(left0[3:], quat_axis_angle([0, 1, 0], 60))
-        pick_right = quat_mul(right0[3:], quat_axis_angle([0, 1, 0], -60))
+        pick_left = quat_mul(left0[3:], quat_axis_angle([0, 1, 0], self.pitch))
+        pick_right = quat_mul(right0[3:], quat_axis_angle([0, 1, 0], -self.pitch))
         m = INSERTION_MEET
         hold_left, hold_right = m + [-0.1, 0, 0], m + [0.15, 0, 0]
         right = Schedule([
@@ -291,7 +297,7 @@ class InsertionExpert(Expert):
             _k(170, hold_left, pick_left, 0),
             _k(300, hold_left, pick_left, 0),
         ])
-        depth, approach, inserted = self.grasp_depth, self.approach, self.inserted
+        depth, approach, mouth, inserted = self.grasp_depth, self.approach, self.mouth, self.inserted
 
         def down_onto(index, side):
             def error(t, obs):
@@ -311,7 +317,12 @@ class InsertionExpert(Expert):
             peg, socket, axis = state[:3], state[7:10], _x_axis(state[10:14])
             if peg[2] < 0.05:  # not held: leave the arm where it is
                 return np.zeros(3)
-            dx = approach if t < 200 else float(_ramp(t, 200, 240, approach, inserted))
+            if t < 205:
+                dx = approach
+            elif t < 215:
+                dx = float(_ramp(t, 205, 215, approach, mouth))
+            else:
+                dx = float(_ramp(t, 215, 250, mouth, inserted))
             return socket + dx * axis - peg
 
         def peg_along_socket(t, obs):
@@ -323,13 +334,22 @@ class InsertionExpert(Expert):
                 peg_axis = -peg_axis
             return np.cross(peg_axis, socket_axis)  # ~ axis * angle for small angles
 
+        def socket_level(t, obs):
+            axis = _x_axis(np.asarray(obs["env_state"])[10:14])
+            level = np.array([axis[0], axis[1], 0.0])
+            return np.cross(axis, level / np.linalg.norm(level))
+
         super().__init__(left, right, {
-            "left": [Servo(40, 105, down_onto(1, "left")), Servo(125, 300, hold("left", hold_left), gain=0.05)],
+            "left": [
+                Servo(40, 105, down_onto(1, "left")),
+                Servo(125, 300, hold("left", hold_left), gain=0.05),
+                Servo(130, 300, socket_level, gain=self.level_gain, kind="rot", limit=0.6),
+            ],
             "right": [
                 Servo(40, 105, down_onto(0, "right")),
-                Servo(150, 175, hold("right", hold_right), gain=0.05),
-                Servo(175, 300, peg_into_socket, gain=0.1, limit=0.12),
-                Servo(175, 300, peg_along_socket, gain=0.1, kind="rot", limit=1.0),
+                Servo(150, 180, hold("right", hold_right), gain=0.05),
+                Servo(180, 300, peg_into_socket, gain=0.1, limit=0.2),
+                Servo(130, 300, peg_along_socket, gain=self.rot_gain, kind="rot", limit=0.6),
             ],
         })
 

@@ -493,8 +493,12 @@ def compare_to_oracle(sim_outputs: Mapping[str, np.ndarray], oracle_outputs: Map
         ref = np.asarray(ref, np.float64)
         sim = np.asarray(sim_outputs[name], np.float64)
         info = params.tensors.get(name)
-        step = float(info["scale"]) if info else max(float(np.abs(ref).max()), 1e-30) / 32767.0
-        diff = np.abs(sim - ref) / step
+        if info:  # a quantized output: compare the integers both dequantized
+            step = float(info["scale"])
+            diff = np.abs(np.rint(sim / step) - np.rint(ref / step))
+        else:
+            step = max(float(np.abs(ref).max()), 1e-30) / 32767.0
+            diff = np.abs(sim - ref) / step
         result[name] = {"within_one_step": float(np.mean(diff <= 1.0 + 1e-6)), "max_steps": float(diff.max()),
                         "step": step, "elements": int(diff.size)}
     return result

@@ -8,7 +8,7 @@ activations and weights. Measured, side by side, for each sample count:
   with MinMax, QDQ, QInt16/QInt16, symmetric; edgec: :func:`quantize_model` with
   ``method=max``, first without the per-node accuracy table, then with it);
 * ``sqnr_db``: output SQNR of each QDQ model against the float model, on held-out
-  samples (8 more from the same generator) run in onnxruntime; for edgec also the
+  samples (``--held-out`` more from another seed) run in onnxruntime; for edgec also the
   integer simulator's outputs (:mod:`edgec.backends.x5.intsim`).
 
 Prints one JSON object. ``--small`` uses a 96x128, 2-encoder-layer ACT (fast).
@@ -87,6 +87,7 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", type=Path, help="an ACT ONNX file (default: exported from the zoo)")
     parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "edgec-bench")
     parser.add_argument("--no-sim", action="store_true", help="skip the integer simulator")
+    parser.add_argument("--held-out", type=int, default=4, help="held-out samples for the SQNR")
     args = parser.parse_args(argv)
 
     from edgec import ir as eir
@@ -94,7 +95,7 @@ def main(argv: list[str] | None = None) -> int:
 
     args.cache.mkdir(parents=True, exist_ok=True)
     path = args.model or act_model(args.cache, args.small)
-    held_out = samples_for(path, 8, seed=12345)
+    held_out = samples_for(path, args.held_out, seed=12345)
     float_session = eir.ort_session(path)
     reference = run_all(float_session, held_out)
     report: dict = {"model": str(path), "small": args.small, "held_out_samples": len(held_out), "runs": []}
@@ -123,7 +124,9 @@ def main(argv: list[str] | None = None) -> int:
             from edgec.backends.x5.intsim import IntegerSimulator
 
             sim = IntegerSimulator(model, result.params)
-            entry["edgec_sim_sqnr_db"] = sqnr(reference, [sim.run(s) for s in held_out])
+            sim_out = [sim.run(s) for s in held_out[:2]]
+            entry["edgec_sim_sqnr_db"] = sqnr(reference[:2], sim_out)
+            entry["edgec_qdq_sqnr_db_same_2"] = sqnr(reference[:2], run_all(oracle_session(result.qdq), held_out[:2]))
         entry["sqnr_margin_db"] = entry["edgec_sqnr_db"] - entry["ort_sqnr_db"]
         entry["time_ratio"] = entry["edgec_seconds"] / entry["ort_seconds"]
         entry["time_ratio_with_per_node_table"] = entry["edgec_seconds_with_per_node_table"] / entry["ort_seconds"]

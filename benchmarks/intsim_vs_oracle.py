@@ -1,0 +1,109 @@
+"""The X5 integer simulator against quantized.onnx (the QDQ oracle) and the float model.
+
+For each model: int16 quantization on deterministic random calibration samples, then on
+held-out inputs: (1) end to end, the share of output elements within one output step of
+the oracle; (2) per node, each quantized node fed the oracle's own inputs, the share of
+its outputs within one step (what the simulator's arithmetic is checked by); (3) the
+simulator's run time against the float model in onnxruntime. Prints JSON.
+
+    python benchmarks/intsim_vs_oracle.py --models act resnet18 mobilenetv2 efficientnet_b2 yolov8n
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import tempfile
+import time
+from pathlib import Path
+
+import numpy as np
+
+
+def per_node(proto, result, x):
+    from edgec.backends.x5 import intsim
+    from edgec.passes.quantize import build_qdq, oracle_session
+
+    qdq, dq = build_qdq(proto, result.params, extra_outputs=True)
+    oracle = oracle_session(qdq)
+    names = [o.name for o in oracle.get_outputs()]
+    values = dict(zip(names, oracle.run(names, x)))
+    program = intsim._SegmentProgram(proto, result.params)
+    env = dict(x)
+    within = total = 0
+    worst = 1.0
+    for step in program.steps:
+        for name in step.node.input:
+            if name in dq and dq[name] in values and name in result.params.tensors:
+                s = result.params.tensors[name]["scale"]
+                env[name] = intsim._Q(np.rint(values[dq[name]].astype(np.float64) / s), s)
+        step.run(env)
+        for name in step.node.output:
+            v = env.get(name)
+            if isinstance(v, intsim._Q) and name in dq and dq[name] in values:
+                ok = np.abs(v.q - np.rint(values[dq[name]].astype(np.float64) / v.scale)) <= 1
+                within += int(ok.sum())
+                total += ok.size
+                worst = min(worst, float(ok.mean()))
+    return within / max(total, 1), worst
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    parser.add_argument("--models", nargs="+", default=["act", "resnet18", "mobilenetv2", "efficientnet_b2", "yolov8n"])
+    parser.add_argument("--dir", type=Path, default=Path(tempfile.gettempdir()) / "edgec-bench")
+    parser.add_argument("--samples", type=int, default=4)
+    parser.add_argument("--runs", type=int, default=2)
+    args = parser.parse_args(argv)
+    import onnx
+
+    from edgec import ir as eir
+    from edgec.backends.x5.intsim import IntegerSimulator, compare_to_oracle
+    from edgec.passes.quantize import QuantizeOptions, oracle_session, quantize_model
+    from edgec.zoo.export import export_onnx
+
+    args.dir.mkdir(parents=True, exist_ok=True)
+    report = {}
+    for name in args.models:
+        path = args.dir / f"{name}.onnx"
+        if not path.exists():
+            export_onnx(name, path)
+        model = eir.load_model(path)
+        proto = onnx.load(str(path))
+        result = quantize_model(model, "random", QuantizeOptions(progress=False, accuracy_samples=0, random_samples=args.samples))
+        x = eir.random_inputs(model, seed=1)
+        oracle = oracle_session(result.qdq)
+        names = [o.name for o in oracle.get_outputs()]
+        expected = dict(zip(names, oracle.run(names, x)))
+        sim = IntegerSimulator(model, result.params)
+        got = sim.run(x)
+        end_to_end = compare_to_oracle(got, expected, result.params)
+        node_rate, node_worst = per_node(proto, result, x)
+        float_session = eir.ort_session(path)
+        float_session.run(None, x)
+        t = time.perf_counter()
+        for _ in range(args.runs):
+            float_session.run(None, x)
+        float_s = (time.perf_counter() - t) / args.runs
+        t = time.perf_counter()
+        for _ in range(args.runs):
+            sim.run(x)
+        sim_s = (time.perf_counter() - t) / args.runs
+        reference = eir.run_model(float_session, x)
+        sqnr = {}
+        for label, out in (("sim", got), ("oracle", expected)):
+            noise = sum(float(np.sum((out[k].astype(np.float64) - reference[k]) ** 2)) for k in reference)
+            signal = sum(float(np.sum(reference[k].astype(np.float64) ** 2)) for k in reference)
+            sqnr[label] = 10 * np.log10(signal / noise) if noise else float("inf")
+        report[name] = {"end_to_end_within_one_step": {k: v["within_one_step"] for k, v in end_to_end.items()},
+                        "per_node_within_one_step": node_rate, "per_node_worst_node": node_worst,
+                        "sqnr_vs_float_db": sqnr, "sim_seconds": sim_s, "float_ort_seconds": float_s,
+                        "sim_over_float": sim_s / float_s}
+        print(json.dumps({name: report[name]}), file=sys.stderr, flush=True)
+    print(json.dumps(report, indent=2))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -374,6 +374,7 @@ class _Rewriter:
         self.reason_by_value: dict[str, str] = {}
         self.boundary = False
         self.shape_outputs: set[ir.Value] = set()
+        self.successor: dict[ir.Node, ir.Node] = {}
         self.rules: dict[str, Callable[[ir.Node], None]] = {op: self._elementwise for op in ELEMENTWISE}
         self.rules.update({op: self._reduce for op in REDUCE})
         self.rules.update({op: self._channel_first for op in CHANNEL_FIRST})
@@ -404,6 +405,8 @@ class _Rewriter:
             ) and not any(a.type in (ir.AttributeType.GRAPH, ir.AttributeType.GRAPHS) for a in node.attributes.values()):
                 self.constant.update(node.outputs)  # fed by a folded Shape
                 continue
+            if self._already_4d(node):
+                continue
             rule = self.rules.get(node.op_type) if node.domain in ("", "ai.onnx") else None
             if rule is None:
                 self._keep(node, f"ISU has no 4D rewrite for {node.domain + '::' if node.domain else ''}{node.op_type}")
@@ -417,6 +420,25 @@ class _Rewriter:
             self.replaced.append(node)
             self.rewritten[node.op_type] += 1
         self.finish()
+
+    def _already_4d(self, node: ir.Node) -> bool:
+        """A node whose tensors are all 4D and held as they are stays itself (its name
+        too), only reading the 4D values of rewritten producers."""
+        if node.op_type in ("Reshape", "Flatten", "Squeeze", "Unsqueeze", "Identity", "Shape", "Size"):
+            return False
+        values = [v for v in (*node.inputs, *node.outputs) if v is not None]
+        if any(not _is_tensor(v) or v.shape is None or len(v.shape) != RANK for v in values if v not in self.constant):
+            return False
+        for v in node.outputs:
+            if v in self.prefer:
+                return False
+        for v in node.inputs:
+            if v is not None and v in self.four and self.four[v][1].groups != tuple(range(RANK)):
+                return False
+        for i, v in enumerate(node.inputs):
+            if v is not None and v in self.four:
+                node.replace_input_with(i, self.four[v][0])
+        return True
 
     def _preferences(self) -> dict[ir.Value, Layout]:
         """Layouts the consumers of a value want, where that is not the default: a 1D
@@ -523,6 +545,9 @@ class _Rewriter:
                     restored.name = name
         for node in reversed(self.replaced):
             self.graph.remove(node, safe=True)
+        for original, new in self.successor.items():  # the main new node takes the old name
+            if original.name and new.graph is self.graph:
+                new.name = original.name
         for node in reversed(list(self.graph)):  # relayouts a failed rule left behind
             if node in self.created and not any(o.uses() or o.is_graph_output() for o in node.outputs):
                 self.graph.remove(node, safe=True)
@@ -654,7 +679,9 @@ class _Rewriter:
         attrs = [ir.Attr(a.name, a.type, a.value) for a in attrs]
         attrs += [ir.convenience.convert_attribute(k, v) for k, v in override.items()]
         dtypes = [o.dtype for o in node.outputs[: len(shapes)]]
-        return self._emit(op or node.op_type, inputs, attrs, shapes, dtypes, domain=node.domain)
+        outputs = self._emit(op or node.op_type, inputs, attrs, shapes, dtypes, domain=node.domain)
+        self.successor[node] = outputs[0].producer()
+        return outputs
 
     def _only_first_outputs(self, node: ir.Node, count: int) -> None:
         for out in node.outputs[count:]:
@@ -754,6 +781,7 @@ class _Rewriter:
         if bias is not None:
             inputs.append(self.const_value(node.inputs[2], np.ascontiguousarray(bias.reshape(n))))
         (value4,) = self._emit("Conv", inputs, {"kernel_shape": [1, 1]}, [(1, n, 1, 1)], [out.dtype], rule=f"{node.op_type}_as_conv")
+        self.successor[node] = value4.producer()
         self.set_out(out, value4, out_layout)
         return True
 
@@ -811,6 +839,7 @@ class _Rewriter:
             if trans_b:
                 (b4,) = self._emit("Transpose", [b4], {"perm": [0, 1, 3, 2]}, [(1, 1, k, n)], [dtype])
         (y,) = self._emit("MatMul", [a4, b4], {}, [(1, 1, m, n)], [dtype])
+        self.successor[node] = y.producer()
         if weight is None and alpha != 1.0:
             scale = self._initializer(np.array(alpha, dtype=dtype.numpy()).reshape(1, 1, 1, 1), "isu_alpha")
             (y,) = self._emit("Mul", [y, scale], {}, [(1, 1, m, n)], [dtype])

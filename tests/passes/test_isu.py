@@ -98,6 +98,51 @@ def test_gemm_becomes_4d_matmul_and_add_with_boundary_reshapes():
     assert result.modified
 
 
+def structure(model: ir.Model) -> list[tuple]:
+    """The graph as (op, attributes, input shapes, output shapes) per node, in order, plus
+    the interface: what a golden comparison checks (value names are ISU's own)."""
+    nodes = []
+    for node in model.graph:
+        attrs = tuple(sorted((a.name, repr(a.value)) for a in node.attributes.values()))
+        ins = tuple(tuple(v.shape.dims) if v is not None else None for v in node.inputs)
+        nodes.append((node.op_type, attrs, ins, tuple(tuple(v.shape.dims) for v in node.outputs)))
+    interface = [(v.name, tuple(v.shape.dims)) for v in (*model.graph.inputs, *model.graph.outputs)]
+    return [*nodes, interface]
+
+
+def test_golden_joint_vector_projection_and_attention_heads():
+    """Before and expected after, both in ONNX text: a joint vector's Linear and the
+    head split of attention, as in ACT."""
+    before = parse(
+        f"""{OPSET}
+        g (float[1, 14] qpos, float[1, 6, 32] x) => (float[1, 32] state, float[1, 4, 6, 8] heads) {{
+            state = Gemm <transB = 1> (qpos, w, b)
+            q = MatMul (x, wq)
+            split = Reshape (q, s4)
+            heads = Transpose <perm = [0, 2, 1, 3]> (split)
+        }}""",
+        w=weights(32, 14), b=weights(32), wq=weights(32, 32), s4=np.array([1, 6, 4, 8], np.int64),
+    )
+    expected = parse(
+        f"""{OPSET}
+        g (float[1, 14] qpos, float[1, 6, 32] x) => (float[1, 32] state, float[1, 4, 6, 8] heads) {{
+            q4 = Reshape (qpos, s_q)
+            mm = MatMul (q4, w4)
+            add = Add (mm, b4)
+            state = Reshape (add, s_state)
+            x4 = Reshape (x, s_x)
+            q = MatMul (x4, wq4)
+            split = Reshape (q, s4)
+            heads = Transpose <perm = [0, 2, 1, 3]> (split)
+        }}""",
+        s_q=np.array([1, 1, 1, 14], np.int64), w4=weights(1, 1, 14, 32), b4=weights(1, 1, 1, 32),
+        s_state=np.array([1, 32], np.int64), s_x=np.array([1, 1, 6, 32], np.int64), wq4=weights(1, 1, 32, 32),
+        s4=np.array([1, 6, 4, 8], np.int64),
+    )
+    out, _ = isu(before)
+    assert structure(out) == structure(expected)
+
+
 def test_gemm_with_transposed_a_and_computed_b():
     model = parse(
         f"""{OPSET}

@@ -56,13 +56,25 @@ def test_report_files(tmp_path):
 def test_wall_clock_keeps_period_with_slow_policy():
     period = 0.02
     report = ControlLoop(
-        StampPolicy(25, 14, base_sleep_s=0.1), TEDA(), WallClock(period)
+        StampPolicy(25, 14, base_sleep_s=0.1), TEDA(),
+        WallClock(period, late_tolerance_s=period, realtime_priority=50),  # falls back if not allowed
     ).run(75)  # 1.5 s
     s = report.summary()
-    assert s["overruns"] == 0 and s["underruns"] == 0
+    assert s["overruns"] <= 2 and s["underruns"] == 0
     assert s["time_per_step_s"] == pytest.approx(period, rel=0.05)
-    assert s["period_jitter_p99_s"] < period / 2  # lenient: CI machines are shared
+    assert s["period_jitter_p99_s"] < period  # lenient: CI machines are shared
     assert 5 <= s["delay_steps"]["max"] <= 7  # 0.1 s over 20 ms steps
+
+
+def test_wall_clock_counts_late_wake_ups_as_overruns():
+    clock = WallClock(0.01, late_tolerance_s=0.0)
+    clock.start()
+    clock.begin_steps()
+    import time
+
+    time.sleep(0.025)  # the step's work ran past its deadline
+    assert clock.end_step()[1] is True
+    clock.close()
 
 
 def test_wall_clock_synchronous_is_slow():

@@ -34,18 +34,6 @@ REPORT_FIELDS = ("target", "model", "latency_ms", "fps", "bpu", "cpu", "transfer
                  "quantization", "passes")
 
 
-@pytest.fixture(autouse=True)
-def builtin_passes():
-    """The x5 pipeline's passes, registered even where their entry points are not installed yet."""
-    from edgec.passes.isu import ISU
-    from edgec.passes.partition import Partition
-
-    registry = default_registry()
-    registry.passes.setdefault("isu", ISU)
-    registry.passes.setdefault("partition", Partition)
-    yield
-
-
 @pytest.fixture
 def mixed_path(tmp_path):
     model = model_from_text(MIXED)
@@ -183,7 +171,7 @@ def test_check_returns_the_placement_table(mixed_path):
 
 # ------------------------------------------------------------------ Table II on the ACT reference
 
-torch = pytest.importorskip("torch")
+import torch  # noqa: E402 - the torch extra is part of the dev install
 
 
 @pytest.fixture(scope="module")
@@ -195,10 +183,8 @@ def act_reports(tmp_path_factory):
     path = export_onnx("act", tmp / "act.onnx")
     reports, seconds = {}, {}
     for label, disable in (("without_isu", ("isu",)), ("with_isu", ())):
-        registry = default_registry()
-        registry.passes.setdefault("isu", __import__("edgec.passes.isu", fromlist=["ISU"]).ISU)
         start = time.perf_counter()
-        art = compile_model(path, "x5", tmp / label, disable=disable, calibration="random", byte_budget=2**30)
+        art = compile_model(path, "x5", tmp / label, disable=disable, calibration="random")
         seconds[label] = time.perf_counter() - start
         reports[label] = art.report
     return reports, seconds
@@ -223,10 +209,6 @@ def test_act_reports_show_where_the_time_goes(act_reports):
         assert r["bpu"]["ms"] + r["cpu"]["ms"] + r["transfers"]["ms"] <= r["latency_ms"]
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "simplify (onnxsim's fuse_matmul_add_bias_into_gemm) rewrites ACT's rank-3 MatMul+Add into "
-    "Reshape -> 2D Gemm -> Reshape, which the X5 rules accept on the BPU; the transformer's MACs then "
-    "stay on the BPU without ISU and the ratio is ~1.6 instead of >= 4"))
 def test_act_isu_speedup_is_at_least_4x(act_reports):
     reports, _ = act_reports
     ratio = reports["without_isu"]["latency_ms"] / reports["with_isu"]["latency_ms"]

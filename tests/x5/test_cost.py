@@ -113,8 +113,8 @@ def test_cpu_matmul_is_far_slower_than_bpu():
     cpu = model.cpu_op(node(m, "m"))
     bpu = model.bpu_op(node(m, "m"), {"m": "bpu", "y": "bpu"})
     gflops = 2 * cpu.macs / cpu.seconds / 1e9
-    assert 1 < gflops < 12  # a few GFLOP/s on an A55 thread
-    assert cpu.seconds > 10 * bpu.seconds
+    assert 4 < gflops < 4 * 12  # a few GFLOP/s on each of the runtime's A55 threads
+    assert cpu.seconds > 5 * bpu.seconds
     assert op_class(node(m, "m")) == "conv"  # a MatMul with a weight is a 1x1 conv on the BPU
 
 
@@ -163,7 +163,7 @@ def test_estimate_uses_partition_transfers():
 
 # ------------------------------------------------------------------ calibration set
 
-torch = pytest.importorskip("torch")
+import torch  # noqa: E402 - the torch extra is part of the dev install
 
 CALIBRATION = [("resnet18", 2.95), ("mobilenetv2", 1.42), ("efficientnet_b2", 3.31), ("yolov8n", 7.0)]
 

@@ -72,10 +72,6 @@ def test_pass_annotates_nodes_and_leaves_the_result():
 
 
 def test_compile_for_x5_keeps_the_outputs():
-    from edgec.registry import default_registry
-
-    if "x5" not in default_registry().backends:
-        pytest.skip("the x5 backend is not registered yet")
     import tempfile
 
     from edgec.compiler import compile_model
@@ -218,7 +214,6 @@ def test_cost_model_keeps_the_island_when_transfers_are_cheap():
 
 
 def test_real_cost_model_interface():
-    pytest.importorskip("edgec.backends.x5.cost")
     from edgec.backends.x5.cost import CostModel, load_hardware
 
     model = model_from_text(ISLAND)

@@ -200,11 +200,14 @@ class ISUOptions:
     Reshape chains and drop Reshapes that change nothing, after the rewrite.
     ``linear``: a fully connected layer on one row (Gemm [1, K] x [K, N], a joint
     vector's projection) as a 4D MatMul [1, 1, 1, K] x [1, 1, K, N] (``matmul``) or as
-    a 1x1 Conv on [1, K, 1, 1] (``conv``, the form the X5 BPU maps Gemm to)."""
+    a 1x1 Conv on [1, K, 1, 1] (``conv``, the form the X5 BPU maps Gemm to).
+    ``decompose_norms``: InstanceNormalization (what torch exports GroupNorm as) becomes
+    4D ReduceMean / Sub / Mul / Sqrt / Div arithmetic, which the BPU runs."""
 
     presimplify: bool = True
     fold_reshapes: bool = True
     linear: Literal["matmul", "conv"] = "matmul"
+    decompose_norms: bool = True
 
 
 class ISU(Pass):
@@ -240,7 +243,7 @@ class ISU(Pass):
             diagnostics.append(Diagnostic("warning", f"opset {opset} is older than 5: ISU left the model as it was", self.name))
             ctx.analyses[self.name] = stats
             return PassResult(model, False, stats, diagnostics)
-        rewriter = _Rewriter(model.graph, opset, options.linear)
+        rewriter = _Rewriter(model.graph, opset, options.linear, options.decompose_norms)
         rewriter.run()
         if options.fold_reshapes:
             _fold_reshapes(model.graph)
@@ -353,10 +356,11 @@ class _Rewriter:
     back to the original shapes and removes them.
     """
 
-    def __init__(self, graph: ir.Graph, opset: int, linear: str = "matmul") -> None:
+    def __init__(self, graph: ir.Graph, opset: int, linear: str = "matmul", decompose_norms: bool = True) -> None:
         self.graph = graph
         self.opset = opset
         self.linear = linear
+        self.decompose = {"InstanceNormalization"} if decompose_norms else set()
         self.four: dict[ir.Value, tuple[ir.Value, Layout]] = {}
         self.cache: dict[tuple[ir.Value, Dims], ir.Value] = {}
         self.shape_consts: dict[Dims, ir.Value] = {}
@@ -389,6 +393,8 @@ class _Rewriter:
             "Shape": self._shape, "Size": self._shape, "Pad": self._pad, "Expand": self._expand,
             "Tile": self._tile, "CumSum": self._cumsum,
         })
+        if decompose_norms:
+            self.rules["InstanceNormalization"] = self._instance_norm
 
     # ------------------------------------------------------------------ driver
 
@@ -425,6 +431,8 @@ class _Rewriter:
         """A node whose tensors are all 4D and held as they are stays itself (its name
         too), only reading the 4D values of rewritten producers."""
         if node.op_type in ("Reshape", "Flatten", "Squeeze", "Unsqueeze", "Identity", "Shape", "Size"):
+            return False
+        if node.op_type in self.decompose:
             return False
         values = [v for v in (*node.inputs, *node.outputs) if v is not None]
         if any(not _is_tensor(v) or v.shape is None or len(v.shape) != RANK for v in values if v not in self.constant):
@@ -1103,6 +1111,47 @@ class _Rewriter:
         )
         self.set_out(out, value4, out_layout)
 
+    def _instance_norm(self, node: ir.Node) -> None:
+        """``decompose_norms``: InstanceNormalization (torch's GroupNorm export) as 4D
+        ReduceMean arithmetic, ops the BPU has: (x - mean) / sqrt(var + eps) * scale + bias
+        with mean and var over H and W of [N, C, H, W] ([N, C, 1, L] for a 1D input)."""
+        x, scale, bias = node.inputs
+        (out,) = node.outputs
+        shape = self.shape(x)
+        if self.opset < 7:  # no broadcasting Sub/Mul/Add: keep the op, in 4D
+            if len(shape) == 3:
+                return self._channel_first(node)
+            raise _Unsupported("opset < 7: its decomposition needs broadcasting arithmetic")
+        if len(shape) not in (3, 4):
+            raise _Unsupported(f"{len(shape)}D input")
+        layout = Layout(shape, (0, 1, 3) if len(shape) == 3 else (0, 1, 2, 3))
+        dims, dtype = layout.dims, out.dtype
+        stat = (dims[0], dims[1], 1, 1)
+        eps = self._initializer(np.array(self._attr(node, "epsilon", 1e-5), dtype.numpy()).reshape(1, 1, 1, 1), "isu_eps")
+        channel = [
+            self.as4d(p, (1, dims[1], 1, 1)) if self.const_array(p) is None
+            else self.const_value(p, np.ascontiguousarray(self.const_array(p).reshape(1, dims[1], 1, 1)))
+            for p in (scale, bias)
+        ]
+
+        def mean(v: ir.Value) -> ir.Value:
+            if self.opset >= 18:
+                axes = self._initializer(np.array([2, 3], np.int64), "isu_axes")
+                return self._emit("ReduceMean", [v, axes], {"keepdims": 1}, [stat], [dtype])[0]
+            return self._emit("ReduceMean", [v], {"axes": [2, 3], "keepdims": 1}, [stat], [dtype])[0]
+
+        x4 = self.as4d(x, dims)
+        (centred,) = self._emit("Sub", [x4, mean(x4)], {}, [dims], [dtype])
+        (square,) = self._emit("Mul", [centred, centred], {}, [dims], [dtype])
+        (var_eps,) = self._emit("Add", [mean(square), eps], {}, [stat], [dtype])
+        (std,) = self._emit("Sqrt", [var_eps], {}, [stat], [dtype])
+        (value4,) = self._emit("Div", [centred, std], {}, [dims], [dtype])
+        if not _constant_equal(self.const_array(scale), 1.0):  # torch's GroupNorm: ones and zeros
+            (value4,) = self._emit("Mul", [value4, channel[0]], {}, [dims], [dtype])
+        if not _constant_equal(self.const_array(bias), 0.0):
+            (value4,) = self._emit("Add", [value4, channel[1]], {}, [dims], [dtype])
+        self.set_out(out, value4, Layout(self.shape(out), layout.groups))
+
     def _channel_first(self, node: ir.Node) -> None:
         x = node.inputs[0]
         shape = self.shape(x)
@@ -1188,6 +1237,10 @@ class _Rewriter:
         axis4 = self._initializer(np.array(layout.axis(axis), dtype=self.const_array(axis_value).dtype), "isu_axis")
         (value4,) = self._emit_like(node, [self.as4d(x, layout.dims), axis4], [layout.dims])
         self.set_out(out, value4, layout)
+
+
+def _constant_equal(array: np.ndarray | None, value: float) -> bool:
+    return array is not None and bool(np.all(array == value))
 
 
 def _split_axis(layout: Layout, axis: int) -> int | None:

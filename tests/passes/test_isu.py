@@ -358,6 +358,29 @@ def test_groupnorm_between_1d_convs_needs_only_its_own_reshapes():
     assert result.stats["non4d_after"] == 0
 
 
+def test_instance_norm_becomes_4d_reduce_mean_arithmetic():
+    model = parse(
+        """<ir_version: 8, opset_import: ["" : 18]>
+        g (float[1, 4, 10] x, float[1, 3, 5, 6] v) => (float[1, 4, 10] y, float[1, 3, 5, 6] z) {
+            y = InstanceNormalization <epsilon = 0.001> (x, ones, zeros)
+            z = InstanceNormalization (v, scale, bias)
+        }""",
+        ones=np.ones(4, np.float32), zeros=np.zeros(4, np.float32), scale=weights(3), bias=weights(3),
+    )
+    out, result = isu(model)
+    assert "InstanceNormalization" not in op_counts(out)
+    assert op_counts(out) == {"Reshape": 2, "ReduceMean": 4, "Sub": 2, "Mul": 3, "Add": 3, "Sqrt": 2, "Div": 2}
+    assert {tuple(n.inputs[0].shape.dims) for n in nodes_of(out, "Sub")} == {(1, 4, 1, 10), (1, 3, 5, 6)}
+    assert result.stats["non4d_after"] == 0
+    kept, _ = run_pass(ISU(), parse(
+        f"""{OPSET}
+        g (float[1, 3, 5, 6] v) => (float[1, 3, 5, 6] z) {{
+            z = InstanceNormalization (v, scale, bias)
+        }}""", scale=weights(3), bias=weights(3),
+    ), decompose_norms=False)
+    assert op_counts(kept.model) == {"InstanceNormalization": 1}
+
+
 def test_linear_as_conv_puts_the_features_in_channels():
     model = parse(
         f"""{OPSET}

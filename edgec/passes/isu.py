@@ -494,7 +494,8 @@ class _Rewriter:
         return self.prefer.get(value) or default_layout(self.shape(value))
 
     def _check_static(self, node: ir.Node) -> None:
-        for value in (*node.inputs, *node.outputs):
+        used = [o for o in node.outputs if o.uses() or o.is_graph_output()]
+        for value in (*node.inputs, *used):
             if value is not None and _is_tensor(value) and value.type is not None and _static_shape(value) is None:
                 raise _Unsupported(f"the shape of '{value.name}' is not static")
             if value is not None and not _is_tensor(value):
@@ -1071,8 +1072,8 @@ class _Rewriter:
         else:
             axes = self._attr(node, "axes", None)
         if not axes:
-            if axes is not None and int(self._attr(node, "noop_with_empty_axes", 0)):
-                raise _Unsupported("noop_with_empty_axes")
+            if int(self._attr(node, "noop_with_empty_axes", 0)):
+                raise _Unsupported("noop_with_empty_axes without axes")
             axes = list(range(rank))
         axes = sorted({int(a) % rank for a in axes})
 

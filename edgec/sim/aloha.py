@@ -169,8 +169,14 @@ def _task_class(mode: str, task: str):
     return Task
 
 
+STIFF_WELD = (0.95, 0.99, 0.001, 0.5, 2.0)
+
+
 class AlohaSim:
     """One ALOHA task (``transfer_cube`` or ``insertion``) in ``joint`` or ``ee`` mode.
+
+    ``weld_solimp`` (``ee`` mode) replaces the impedance of the mocap welds, e.g.
+    :data:`STIFF_WELD` for a gripper that goes where the mocap body is.
 
     >>> sim = AlohaSim("transfer_cube")
     >>> obs = sim.reset(seed=0)
@@ -178,7 +184,8 @@ class AlohaSim:
     >>> obs, reward = sim.step(action)     # action [14] joint targets
     """
 
-    def __init__(self, task: str, mode: str = "joint", render: RenderConfig | None = None):
+    def __init__(self, task: str, mode: str = "joint", render: RenderConfig | None = None,
+                 weld_solimp: tuple[float, ...] | None = None):
         from dm_control import mujoco
         from dm_control.rl import control
         from gym_aloha.constants import ASSETS_DIR
@@ -189,6 +196,12 @@ class AlohaSim:
         self.mode = mode
         self.render_config = render or RenderConfig()
         physics = mujoco.Physics.from_xml_path(str(ASSETS_DIR / _XML[(mode, task)]))
+        if weld_solimp is not None:
+            if mode != "ee":
+                raise ValueError("weld_solimp applies to the end-effector (mocap) task only")
+            # gym-aloha's welds (solimp 0.25 0.25) let the arm, which hangs from the mocap
+            # body, sag by centimetres and tens of degrees; (0.95 0.99 ...) tracks exactly
+            physics.model.eq_solimp[:] = weld_solimp
         quality = physics.model.vis.quality
         quality.shadowsize = self.render_config.shadowsize
         quality.offsamples = self.render_config.offsamples

@@ -4,10 +4,12 @@
    the task, nothing rendered (about 1 ms of physics per 20 ms step). The joint
    trajectory is read off it: at step t, the arm joints the EE task reached after step t
    and the gripper opening the expert commanded at step t.
-2. :func:`replay`: that trajectory is applied, open loop, as the joint-position action of
+2. :func:`refine`: a few unrendered replays in the joint task correct the actions for
+   the joint servos' tracking error, so that the replay goes where the expert went.
+3. :func:`replay`: that trajectory is applied, open loop, as the joint-position action of
    the joint-space task (the one a policy controls), rendering only the cameras asked for,
    once per step, before the action (what a policy would see).
-3. The episode succeeds when the replay's reward reaches 4 (gym-aloha's last subtask).
+4. The episode succeeds when the replay's reward reaches 4 (gym-aloha's last subtask).
 """
 
 from __future__ import annotations
@@ -17,12 +19,17 @@ import time
 import numpy as np
 
 from edgec.sim.aloha import EPISODE_STEPS, MAX_REWARD, AlohaSim, RenderConfig
-from edgec.sim.scripted import make_expert
+from edgec.sim.scripted import EXPERTS, make_expert
+
+
+def ee_sim(task: str) -> AlohaSim:
+    """The end-effector task as the expert of ``task`` expects it (its weld stiffness)."""
+    return AlohaSim(task, "ee", weld_solimp=EXPERTS[task].weld_solimp)
 
 
 def expert_rollout(task: str, seed: int, steps: int = EPISODE_STEPS, sim: AlohaSim | None = None) -> dict:
     """Run the scripted expert in the EE task: ``{"action": [steps, 14], "reward": [steps]}``."""
-    sim = sim or AlohaSim(task, "ee")
+    sim = sim or ee_sim(task)
     obs = sim.reset(seed)
     expert = make_expert(task, obs)
     actions, rewards = [], []
@@ -33,6 +40,32 @@ def expert_rollout(task: str, seed: int, steps: int = EPISODE_STEPS, sim: AlohaS
         actions.append(np.concatenate([q[:6], [ee_action[7]], q[7:13], [ee_action[15]]]))
         rewards.append(reward)
     return {"action": np.asarray(actions, dtype=np.float32), "reward": np.asarray(rewards, dtype=np.float32)}
+
+
+ARM = np.r_[0:6, 7:13]  # the arm joints of the 14-dim layout (not the grippers)
+
+
+def refine(task: str, seed: int, targets: np.ndarray, iterations: int = 2,
+           sim: AlohaSim | None = None) -> np.ndarray:
+    """Joint actions whose replay follows ``targets`` [T, 14] more closely.
+
+    The joint task's position servos are weak on the wrist (kp 10-50) and sag under
+    gravity, so replaying the reached joint angles as targets lands a few millimetres
+    off where the expert was: enough to jam a peg. Each iteration replays the actions
+    (no rendering), measures the tracking error of the arm joints (reached after step t
+    minus the target of step t) and subtracts it from the action (iterative learning
+    control). Grippers are left as commanded.
+    """
+    sim = sim or AlohaSim(task, "joint")
+    actions = np.asarray(targets, dtype=np.float64).copy()
+    for _ in range(iterations):
+        sim.reset(seed)
+        reached = np.empty_like(actions)
+        for t, action in enumerate(actions):
+            obs, _ = sim.step(action)
+            reached[t] = obs["qpos"]
+        actions[:, ARM] -= reached[:, ARM] - targets[:, ARM]
+    return actions.astype(np.float32)
 
 
 def replay(task: str, seed: int, actions: np.ndarray, cameras=("top",), sim: AlohaSim | None = None,
@@ -62,18 +95,19 @@ def replay(task: str, seed: int, actions: np.ndarray, cameras=("top",), sim: Alo
 
 def collect_episode(task: str, seed: int, steps: int = EPISODE_STEPS, cameras=("top",),
                     render: RenderConfig | None = None, sims: dict | None = None,
-                    progress=None) -> tuple[dict[str, np.ndarray], dict]:
+                    progress=None, refine_iterations: int = 2) -> tuple[dict[str, np.ndarray], dict]:
     """One demonstration: (arrays, metadata). ``sims`` may hold reusable ``"ee"`` and
     ``"joint"`` :class:`AlohaSim` instances (building one costs ~0.1 s)."""
     sims = sims if sims is not None else {}
     if "ee" not in sims:
-        sims["ee"] = AlohaSim(task, "ee")
+        sims["ee"] = ee_sim(task)
     if "joint" not in sims:
         sims["joint"] = AlohaSim(task, "joint", render)
     t0 = time.perf_counter()
     rollout = expert_rollout(task, seed, steps, sims["ee"])
+    actions = refine(task, seed, rollout["action"], refine_iterations, sims["joint"])
     t1 = time.perf_counter()
-    arrays = replay(task, seed, rollout["action"], cameras, sims["joint"], progress=progress)
+    arrays = replay(task, seed, actions, cameras, sims["joint"], progress=progress)
     t2 = time.perf_counter()
     rewards = arrays["reward"]
     reached = np.flatnonzero(rewards >= MAX_REWARD)
@@ -84,7 +118,10 @@ def collect_episode(task: str, seed: int, steps: int = EPISODE_STEPS, cameras=("
         "max_reward": float(rewards.max()),
         "first_success_step": int(reached[0]) if reached.size else None,
         "ee_max_reward": float(rollout["reward"].max()),
+        "refine_iterations": int(refine_iterations),
+        # mean |reached - expert| over the arm joints, after the first 10 steps (start transient)
+        "tracking_error_rad": float(np.abs(arrays["qpos"][11:, ARM] - rollout["action"][10:-1, ARM]).mean()),
         "cameras": list(cameras),
-        "seconds": {"expert": round(t1 - t0, 3), "replay": round(t2 - t1, 3)},
+        "seconds": {"expert_and_refine": round(t1 - t0, 3), "replay": round(t2 - t1, 3)},
     }
     return arrays, meta

@@ -5,8 +5,12 @@ Each expert is a pair of key-pose schedules (one per arm). A key pose gives, at 
 quaternion wxyz) and the gripper opening (0 closed, 1 open). Between key poses the
 position and the opening are interpolated linearly and the orientation by spherical
 linear interpolation. The schedules are built from the object poses of the episode, so an
-expert is built per episode (:func:`make_expert`) and then queried step by step; it needs
-no feedback, which is what makes the resulting joint trajectory replayable.
+expert is built per episode (:func:`make_expert`) and then queried step by step with the
+current observation: in a few windows (:class:`Servo`) it corrects an arm's position or
+orientation from the measured object poses. It runs in the end-effector (mocap) task
+only, with stiff welds (:data:`edgec.sim.aloha.STIFF_WELD`) so that a key pose is where
+the gripper goes; the joint trajectory it produces there is then replayed open loop in
+the joint-space task, and that replay is what gets recorded (:mod:`edgec.sim.collect`).
 
 Orientation convention of the mocap end-effector tasks: the identity quaternion points the
 left gripper along +x and the right gripper along -x (towards the middle of the table),
@@ -21,7 +25,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from edgec.sim.aloha import check_task
+from edgec.sim.aloha import STIFF_WELD, check_task
 
 # ---------------------------------------------------------------- quaternions (w, x, y, z)
 
@@ -109,9 +113,9 @@ class Servo:
     term ``offset += gain * error`` (at most ``limit`` long), kept after ``stop``; for
     ``kind="rot"``, a rotation vector (world frame) that would turn a carried object onto
     its target orientation, integrated the same way into a rotation applied before the
-    scheduled orientation. The mocap weld is compliant (the arm hangs from it), so an
-    open-loop key pose misses by centimetres and tens of degrees; this closes the gap
-    where it matters.
+    scheduled orientation. Key poses are planned from the objects' initial poses; the
+    servos follow the objects as they actually are (a grasped object shifts and tilts in
+    the fingers, the arm meets contact), which is what makes the experts reliable.
     """
 
     start: int
@@ -133,6 +137,9 @@ class Expert:
     """
 
     name = "expert"
+    #: Impedance of the mocap welds this expert was tuned with (None: gym-aloha's own,
+    #: under which the hanging arm sags by centimetres and tens of degrees).
+    weld_solimp: tuple[float, ...] | None = STIFF_WELD
 
     def __init__(self, left: Schedule, right: Schedule, servos: dict[str, list[Servo]] | None = None):
         self.left = left
@@ -184,10 +191,11 @@ INSERTION_MEET = np.array([0.0, 0.5, 0.15])
 
 
 class TransferCubeExpert(Expert):
-    """Right arm picks the cube (pitched 60 degrees down) and lifts it to the middle; the
-    left arm, rolled 90 degrees so its fingers close vertically, waits beside it, then
-    servoes its weld point onto the cube (measured), closes; the right lets go and both
-    back off. Reward 4 (cube held by the left gripper, off the table) near t=210."""
+    """Right arm picks the cube (pitched 60 degrees down, servoed over the cube on the way
+    down) and lifts it to the middle; the left arm, rolled 90 degrees so its fingers close
+    vertically, waits beside it, then servoes its weld point onto the cube (measured) and
+    closes; the right lets go and both back off. Reward 4 (cube held by the left gripper,
+    off the table) near t=215."""
 
     name = "transfer_cube"
     #: Right weld point above the cube centre at the grasp (the fingertips are ~2 cm lower).
@@ -257,7 +265,7 @@ class InsertionExpert(Expert):
 
     name = "insertion"
     #: Weld point above the object centre at the grasp.
-    grasp_depth = 0.015
+    grasp_depth = 0.02
     #: Gripper pitch (degrees down) of both arms.
     pitch = 60.0
     #: Gains of the orientation servos (peg onto the socket's axis; socket kept level).

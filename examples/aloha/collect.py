@@ -22,7 +22,7 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 
 from edgec.sim import TASKS  # noqa: E402
 from edgec.sim.aloha import EPISODE_STEPS, FPS, GYM_IDS, AlohaSim, RenderConfig  # noqa: E402
-from edgec.sim.collect import collect_episode  # noqa: E402
+from edgec.sim.collect import collect_episode, ee_sim  # noqa: E402
 from edgec.sim.scripted import EXPERTS  # noqa: E402
 from edgec.sim.dataset import episode_indices, episode_name, write_episode, write_meta  # noqa: E402
 
@@ -51,7 +51,7 @@ def main(argv=None) -> int:
     }
     write_meta(out, meta)
     done = set() if args.overwrite else set(episode_indices(out))
-    sims = {"ee": AlohaSim(args.task, "ee"), "joint": AlohaSim(args.task, "joint", render)}
+    sims = {"ee": ee_sim(args.task), "joint": AlohaSim(args.task, "joint", render)}
     results = []
     t_start = time.perf_counter()
     for i in range(args.episodes):
@@ -84,7 +84,7 @@ def main(argv=None) -> int:
         "failed_seeds": [r["seed"] for r in results if not r["success"]],
         "max_reward_histogram": {str(k): sum(int(r["max_reward"]) == k for r in results) for k in range(5)},
         "seconds_per_episode": (round(sum(r["seconds"]["total"] for r in fresh) / len(fresh), 2) if fresh else None),
-        "seconds_expert_per_episode": (round(sum(r["seconds"]["expert"] for r in fresh) / len(fresh), 2) if fresh else None),
+        "seconds_unrendered_per_episode": (round(sum(r["seconds"]["total"] - r["seconds"]["replay"] for r in fresh) / len(fresh), 2) if fresh else None),
         "bytes_on_disk": size,
     }
     (out / "summary.json").write_text(json.dumps(summary, indent=1) + "\n")

@@ -116,3 +116,24 @@ def test_simplify_preserves_outputs(tmp_path):
     before = eir.run_model(model, inputs)
     after = eir.run_model(Simplify().run(model, PassContext()).model, inputs)
     np.testing.assert_allclose(after["y"], before["y"])
+
+
+def test_simplify_reads_external_data(tmp_path):
+    """A model whose weights sit in a .data file beside it simplifies wherever the cwd is."""
+    from edgec.passes.simplify import Simplify
+
+    import onnx
+
+    big = bad_models.good_model()
+    w = onnx.numpy_helper.from_array(np.ones((1, 4096), dtype=np.float32), "w")
+    big.graph.initializer[0].CopyFrom(w)
+    big.graph.input[0].type.tensor_type.shape.dim[1].dim_value = 4096
+    big.graph.output[0].type.tensor_type.shape.dim[1].dim_value = 4096
+    model_dir = tmp_path / "m"
+    model_dir.mkdir()
+    onnx.save(big, str(model_dir / "m.onnx"), save_as_external_data=True, location="m.onnx.data", size_threshold=0)
+    model = eir.load_model(model_dir / "m.onnx")
+    result = Simplify().run(model, PassContext())
+    assert not result.stats.get("onnxsim_failed"), result.diagnostics
+    x = {"x": np.full((1, 4096), -0.5, dtype=np.float32)}
+    np.testing.assert_allclose(eir.run_model(result.model, x)["y"], np.full((1, 4096), 0.5, dtype=np.float32))

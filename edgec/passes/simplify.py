@@ -46,7 +46,8 @@ class Simplify(Pass):
         import onnxsim
 
         opts: SimplifyOptions = ctx.options_for(self)
-        proto = ir.to_proto(model)
+        # onnxsim reads external data relative to the working directory: give it the data itself.
+        proto = ir.to_proto(ir.external_data.load_to_model(model))
         # Before IR version 4 every initializer had to be a graph input too; onnx_ir writes
         # initializers apart, so state the version that allows that.
         proto.ir_version = max(proto.ir_version, 4)

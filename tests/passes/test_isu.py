@@ -669,9 +669,6 @@ def test_full_size_act_has_no_non4d_tensor_left(zoo_model):
 
 # --------------------------------------------------------------------------- onnx's backend models
 
-# The 'light' models are full-size ImageNet CNNs (VGG19, DenseNet121, ...) with
-# constant weights: the sweep runs the three smallest, which cover what the others have.
-LIGHT = {"light/light_squeezenet", "light/light_shufflenet", "light/light_inception_v1"}
 # Runnable models (onnxruntime runs them) whose ISU output is not compared, with the reason.
 EXCLUDED: dict[str, str] = {}
 
@@ -685,7 +682,7 @@ def test_every_runnable_onnx_backend_model_keeps_its_outputs():
     passed, not_runnable, failures = [], {}, {}
     non4d = [0, 0]
     for case in iter_cases():
-        if case.name in EXCLUDED or (case.name.startswith("light/") and case.name not in LIGHT):
+        if case.name in EXCLUDED:
             continue
         try:
             session = eir.ort_session(case.model_path)

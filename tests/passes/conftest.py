@@ -9,12 +9,11 @@ from pathlib import Path
 import numpy as np
 import onnx
 import onnx_ir as ir
-import pytest
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))  # tests/backend_data.py
 
-from edgec import ir as eir  # noqa: E402
-from edgec.pipeline import PassContext, PassResult  # noqa: E402
+from edgec import ir as eir
+from edgec.pipeline import PassContext, PassResult
 
 
 def parse(text: str, **initializers: np.ndarray) -> ir.Model:
@@ -79,20 +78,3 @@ def assert_same_outputs(
     reference = eir.run_model(ref_session, inputs)
     assert_outputs_match(reference, eir.run_model(after, inputs), rel)
     return reference
-
-
-@pytest.fixture(scope="session")
-def zoo_model(tmp_path_factory):
-    """``zoo_model(name, **overrides)``: the zoo model exported once per session."""
-    export = pytest.importorskip("edgec.zoo.export")
-    cache: dict[tuple, Path] = {}
-
-    def get(name: str, **overrides) -> Path:
-        key = (name, tuple(sorted(overrides.items())))
-        if key not in cache:
-            tag = "_".join([name, *(f"{k}{v}" for k, v in sorted(overrides.items()))])
-            path = tmp_path_factory.mktemp("zoo") / f"{tag}.onnx"
-            cache[key] = export.export_onnx(name, path, check=False, **overrides)
-        return cache[key]
-
-    return get

@@ -93,6 +93,13 @@ def replay(task: str, seed: int, actions: np.ndarray, cameras=("top",), sim: Alo
     return arrays
 
 
+def _tracking_error(qpos: np.ndarray, targets: np.ndarray) -> float:
+    """Mean |reached - expert| of the arm joints, after the start transient (10 steps)."""
+    skip = min(10, max(len(targets) - 2, 0))
+    reached, wanted = qpos[skip + 1 :, ARM], targets[skip:-1, ARM]
+    return float(np.abs(reached - wanted).mean()) if reached.size else 0.0
+
+
 def collect_episode(task: str, seed: int, steps: int = EPISODE_STEPS, cameras=("top",),
                     render: RenderConfig | None = None, sims: dict | None = None,
                     progress=None, refine_iterations: int = 2) -> tuple[dict[str, np.ndarray], dict]:
@@ -119,8 +126,7 @@ def collect_episode(task: str, seed: int, steps: int = EPISODE_STEPS, cameras=("
         "first_success_step": int(reached[0]) if reached.size else None,
         "ee_max_reward": float(rollout["reward"].max()),
         "refine_iterations": int(refine_iterations),
-        # mean |reached - expert| over the arm joints, after the first 10 steps (start transient)
-        "tracking_error_rad": float(np.abs(arrays["qpos"][11:, ARM] - rollout["action"][10:-1, ARM]).mean()),
+        "tracking_error_rad": _tracking_error(arrays["qpos"], rollout["action"]),
         "cameras": list(cameras),
         "seconds": {"expert_and_refine": round(t1 - t0, 3), "replay": round(t2 - t1, 3)},
     }

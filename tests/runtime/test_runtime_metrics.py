@@ -9,7 +9,14 @@ import numpy as np
 import pytest
 from runtime_helpers import StampPolicy
 
-from edgec.runtime import TEDA, ControlLoop, Synchronous, VirtualClock, WallClock, smoothness
+from edgec.runtime import (
+    TEDA,
+    ControlLoop,
+    Synchronous,
+    VirtualClock,
+    WallClock,
+    smoothness,
+)
 
 
 def test_smoothness_figures():
@@ -48,7 +55,7 @@ def test_report_files(tmp_path):
     report.save_csv(tmp_path / "r.csv")
     rows = list(csv.DictReader(open(tmp_path / "r.csv")))
     assert len(rows) == 60 and {"t3_s", "t4_s", "total_s", "a2"} <= set(rows[0])
-    pytest.importorskip("matplotlib")
+    import matplotlib  # noqa: F401
     report.plot(tmp_path / "r.png")
     assert (tmp_path / "r.png").stat().st_size > 10_000
 

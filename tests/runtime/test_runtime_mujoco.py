@@ -1,11 +1,10 @@
 """The closed loop in MuJoCo: TEDA finishes a reach sooner and smoother than the baseline."""
 
-import pytest
 
-pytest.importorskip("mujoco")
+import mujoco  # noqa: F401 - the sim extra is part of the dev install
 
-from edgec.runtime import TEDA, ControlLoop, Synchronous, VirtualClock  # noqa: E402
-from edgec.runtime.sim_reach import ReachPlanner, ReachTask, episode_metrics  # noqa: E402
+from edgec.runtime import TEDA, ControlLoop, Synchronous, VirtualClock
+from edgec.runtime.sim_reach import ReachPlanner, ReachTask, episode_metrics
 
 
 def reach(scheduler, seed=0):

@@ -13,9 +13,9 @@ from edgec.errors import RuntimeConfigError
 from edgec.runtime import (
     TEDA,
     ControlLoop,
-    Predicted,
     PolicyOutputError,
     PredictContext,
+    Predicted,
     VirtualClock,
     as_policy,
 )
@@ -135,7 +135,7 @@ def test_onnx_session_runs_in_the_loop(tmp_path):
 
 
 def test_torch_module():
-    torch = pytest.importorskip("torch")
+    import torch
 
     class Head(torch.nn.Module):
         def forward(self, qpos):

@@ -203,6 +203,7 @@ class ArtifactPolicy(Policy):
         self.context_names = [n for n in names if n in ("leftover", "delay")]
         self.wants_context = bool(self.context_names)
         shapes = getattr(executable, "input_shapes", None) or {}
+        shapes = shapes() if callable(shapes) else shapes  # Executable.input_shapes() is a method
         self.ranks = {n: len(s) for n, s in dict(shapes).items()}
         for n in self.obs_names:  # without shapes, observations are assumed unbatched
             self.ranks.setdefault(n, None)

@@ -263,6 +263,31 @@ def run(ctx: click.Context, artifact: Path, inputs_file: Path | None, save: Path
         np.savez(save, **result.outputs)
 
 
+@cli.command()
+@click.argument("artifact", type=click.Path(path_type=Path))
+@click.option("--data", "data_path", type=click.Path(path_type=Path), required=True,
+              help=".npz of inputs and ground-truth outputs keyed by name (a leading sample axis is allowed).")
+@click.option("--json", "as_json", is_flag=True, help="Print the report as JSON.")
+def evaluate(artifact: Path, data_path: Path, as_json: bool) -> None:
+    """Accuracy of a compiled ARTIFACT on a dataset: the paper's e0/e1 and the output cosine."""
+    import json
+
+    from edgec.accuracy import evaluate_artifact
+
+    report = evaluate_artifact(artifact, data_path)
+    if as_json:
+        console.print_json(json.dumps(report.to_dict(), default=str))
+        return
+    table = Table(title=f"{artifact.name}: {report.samples} samples ({report.runner})")
+    for col in ("output", "e0", "e1", "e0/e1", "cosine", "SQNR dB"):
+        table.add_column(col)
+    for o in report.outputs:
+        table.add_row(o.name, f"{o.e0:.4g}", f"{o.e1:.4g}", f"{o.accuracy:.4f}", f"{o.cosine:.6f}",
+                      "inf" if o.sqnr_db is None else f"{o.sqnr_db:.1f}")
+    console.print(table)
+    console.print(report.summary())
+
+
 def load_npz(path: Path) -> dict[str, np.ndarray]:
     try:
         with np.load(path, allow_pickle=False) as data:

@@ -51,7 +51,7 @@ def compile_mixed(mixed_path, tmp_path, **kw):
 def test_registered_with_pipelines():
     backend = default_registry().get_backend("x5")
     assert isinstance(backend, X5Backend)
-    assert backend.default_pipeline == ("simplify", "isu", "partition")
+    assert backend.default_pipeline == ("simplify", "isu", "partition", "quantize")
     assert backend.check_pipeline == ("simplify", "isu", "partition")
     assert backend.description
 
@@ -60,7 +60,7 @@ def test_registered_with_pipelines():
 def test_artifact_files_and_report_contract(mixed_path, tmp_path, disable):
     art = compile_mixed(mixed_path, tmp_path, disable=disable)
     for f in ("model.onnx", "optimized_float.onnx", "program.json", "layers.csv", "trace.json",
-              "report.json", "report.md"):
+              "report.json", "report.md", "quantized.onnx", "quantization.json"):
         assert (art.path / f).is_file(), f
     r = art.report
     for key in REPORT_FIELDS:
@@ -70,11 +70,12 @@ def test_artifact_files_and_report_contract(mixed_path, tmp_path, disable):
     assert set(r["cpu"]) >= {"ops", "ms"} and set(r["transfers"]) >= {"count", "bytes", "ms"}
     assert set(r["isu"]) >= {"non4d_before", "non4d_after"}
     assert r["quantization"]["dtype"] == "int16"
-    assert r["quantization"]["method"] == "none (float path; int16 costed)"
+    assert r["quantization"]["method"] == "max" and r["quantization"]["samples"] > 0
+    assert 0.99 <= r["quantization"]["min_cosine"] <= 1.0
     parts = r["bpu"]["ms"] + r["cpu"]["ms"] + r["transfers"]["ms"] + r["transfers"]["io_ms"]
     assert parts <= r["latency_ms"] + 1e-9
     md = (art.path / "report.md").read_text()
-    for title in ("Where the time goes", "Top 10 layers", "CPU nodes", "Partition decisions"):
+    for title in ("Where the time goes", "Top 10 layers", "CPU nodes", "Partition decisions", "Quantization"):
         assert f"## {title}" in md
     assert "int16" in md and "float" in md
     if disable:  # ISU off: the rank-3 Softmax stays on the CPU, between two BPU subgraphs

@@ -12,12 +12,16 @@ it with :mod:`edgec.backends.x5.cost` and writes the artifact:
 - ``trace.json``: the timeline (Chrome trace format, opens in Perfetto);
 - ``report.json`` / ``report.md`` (written by the compiler from the returned report).
 
-Until the quantization pass lands, BPU ops are costed as int16 and executed in float.
+With the ``quantize`` pass in the pipeline (the default) the artifact also has
+``quantized.onnx`` (the QDQ model onnxruntime runs: the oracle) and ``quantization.json``
+(the scales), and BPU segments run in emulated integer arithmetic
+(:mod:`edgec.backends.x5.intsim`). Without it they run in float, costed as int16.
 """
 
 from __future__ import annotations
 
 import csv
+import json
 import time
 from pathlib import Path
 from typing import Any, ClassVar
@@ -36,7 +40,7 @@ from edgec.pipeline import PassContext, PipelineResult
 from edgec.report import CompileReport
 
 DEFAULT_DTYPE = "int16"
-QUANT_METHOD = "none (float path; int16 costed)"
+QUANT_METHOD = "none (no quantize pass: float path, int16 costed)"
 
 
 def _value_shapes(values) -> dict[str, list[int]]:
@@ -61,13 +65,20 @@ def _check_inputs(inputs: dict[str, np.ndarray], expected: dict[str, list[int]])
 
 class X5Executable:
     """An X5 artifact loaded for running: segments executed in order (BPU segments in
-    float until quantization lands), with the simulator's predicted board latency."""
+    integer arithmetic when the artifact is quantized), with the predicted board latency."""
 
     def __init__(self, artifact: Artifact) -> None:
         from edgec.backends.x5.segments import SegmentedProgram
 
         self.artifact = artifact
         self.program = SegmentedProgram.from_artifact(artifact)
+        self.runner = None
+        if artifact.program.get("quantization"):
+            from edgec.backends.x5.intsim import IntegerRunner
+            from edgec.passes.quantize import QuantParams
+
+            data = json.loads((artifact.path / artifact.program["quantization"]).read_text())
+            self.runner = {"bpu": IntegerRunner(QuantParams.from_json(data["params"]))}
         self._shapes = {k: list(v) for k, v in artifact.program.get("inputs", {}).items()}
         self.input_names = list(self._shapes) or list(self.program.input_names)
         self.output_names = list(self.program.output_names)
@@ -81,7 +92,7 @@ class X5Executable:
         if self._shapes:
             _check_inputs(inputs, self._shapes)
         start = time.perf_counter()
-        outputs = self.program.run(inputs)
+        outputs = self.program.run(inputs, runner=self.runner)
         elapsed = time.perf_counter() - start
         return RunResult(outputs, elapsed, self.predicted_latency_s,
                          {"segment_host_seconds": list(self.program.last_seconds)})
@@ -95,7 +106,7 @@ class X5Backend:
         "D-Robotics RDK X5 simulator: BPU/CPU partition, int16 cycle cost model, "
         "placement table, per-layer CSV and timeline trace"
     )
-    default_pipeline: ClassVar[tuple[str, ...]] = ("simplify", "isu", "partition")
+    default_pipeline: ClassVar[tuple[str, ...]] = ("simplify", "isu", "partition", "quantize")
     check_pipeline: ClassVar[tuple[str, ...]] = ("simplify", "isu", "partition")
 
     def __init__(self, hardware_path: str | Path | None = None, dtype: str = DEFAULT_DTYPE) -> None:
@@ -144,21 +155,27 @@ class X5Backend:
 
         out_dir = Path(out_dir)
         partition = self._partition(model, ctx)
+        quant = ctx.analyses.get("quantization")
+        if quant is not None:
+            self.dtype = quant.params.dtype  # cost the BPU in the dtype it was quantized to
         estimate = self.estimate(model, ctx)
         latency_ms = estimate.latency_s * 1e3
 
         eir.save_model(model, out_dir / "model.onnx")
-        # Until quantization lands the compiled model is the float one: the same graph.
+        # The float graph: quantization is kept apart (quantized.onnx, quantization.json).
         eir.save_model(model, out_dir / "optimized_float.onnx")
         segments = SegmentedProgram(model, partition).save(out_dir)
+        quant_files = quant.save(out_dir) if quant is not None else {}
         inputs = _value_shapes(v for v in model.graph.inputs if not v.is_initializer())
         outputs = _value_shapes(model.graph.outputs)
         write_program(
             out_dir, self.name,
             inputs=inputs, outputs=outputs, segments=segments, dtype=self.dtype,
-            execution="float (BPU segments run in float until the quantization pass lands)",
+            execution=("BPU segments in emulated integer arithmetic, CPU segments in float32" if quant
+                       else "float (no quantize pass: BPU segments run in float)"),
             predicted_latency_ms=latency_ms,
             optimized_float="optimized_float.onnx",
+            **quant_files,
         )
         write_layers_csv(out_dir / "layers.csv", estimate)
         write_trace(out_dir / "trace.json", estimate)
@@ -200,13 +217,7 @@ class X5Backend:
             },
             ddr_bytes=estimate.ddr_bytes,
             isu=self._isu(model, ctx),
-            quantization={
-                "dtype": self.dtype,
-                "method": QUANT_METHOD,
-                "samples": None,
-                "min_cosine": None,
-                "calibration": _calibration_label(ctx.calibration),
-            },
+            quantization=self._quantization(ctx),
             passes=pipeline.records,
             inputs=inputs,
             outputs=outputs,
@@ -215,12 +226,15 @@ class X5Backend:
         report.notes += [
             f"latency is the simulator's estimate for the RDK X5 (hardware constants: "
             f"edgec/backends/x5/hardware.json, fit in docs/x5-cost-model.md), not a measurement",
-            f"BPU ops are costed as {self.dtype} and executed in float: the quantization pass is not "
-            f"in the pipeline yet",
             f"model: {model_macs(model) / 1e6:,.1f} MMACs, {param_count(model):,} parameters",
         ]
+        quant = ctx.analyses.get("quantization")
+        if quant is None:
+            report.notes.append(f"no quantize pass ran: BPU ops are costed as {self.dtype} and executed in float")
+        else:
+            report.sections.append(("Quantization", quant.markdown()))
         if ctx.calibration == "random":
-            report.notes.append("calibration 'random': accepted; no quantization runs yet, so it has no effect")
+            report.notes.append("calibrated on random inputs: the accuracy figures say little about real data")
         report.sections += [
             ("Where the time goes", time_table(estimate)),
             ("Top 10 layers", top_layers_table(estimate, 10)),
@@ -228,6 +242,13 @@ class X5Backend:
             ("Partition decisions", decisions_text(partition)),
         ]
         return report
+
+    def _quantization(self, ctx: PassContext) -> dict[str, Any]:
+        quant = ctx.analyses.get("quantization")
+        if quant is None:
+            return {"dtype": self.dtype, "method": QUANT_METHOD, "samples": None, "min_cosine": None,
+                    "calibration": _calibration_label(ctx.calibration)}
+        return {**quant.report(), "calibration": _calibration_label(ctx.calibration)}
 
     def _isu(self, model: ir.Model, ctx: PassContext) -> dict[str, Any]:
         stats = ctx.analyses.get("isu")

@@ -13,15 +13,16 @@ from edgec.cli import main
 
 def test_evaluate_prints_e0_e1(zoo_model, tmp_path, capsys):
     path = zoo_model("mlp_policy")
-    out = tmp_path / "mlp"
-    with pytest.raises(SystemExit) as info:
-        main(["compile", str(path), "-t", "x5", "-o", str(out), "--calib", "random", "-q"])
-    assert info.value.code == 0
     model = eir.load_model(path)
     rng = np.random.default_rng(0)
     (name,) = [v.name for v in model.graph.inputs]
     shape = list(model.graph.inputs[0].shape.dims)
     x = rng.standard_normal([6, *shape]).astype(np.float32)  # a leading sample axis
+    np.savez(tmp_path / "calib.npz", **{name: x})
+    out = tmp_path / "mlp"
+    with pytest.raises(SystemExit) as info:
+        main(["compile", str(path), "-t", "x5", "-o", str(out), "--calib", str(tmp_path / "calib.npz"), "-q"])
+    assert info.value.code == 0
     y = np.stack([eir.run_model(model, {name: x[i]})["actions"] for i in range(6)])
     truth = y + 0.05 * rng.standard_normal(y.shape).astype(np.float32)  # demonstrations are noisy
     np.savez(tmp_path / "data.npz", **{name: x, "actions": truth})

@@ -9,6 +9,8 @@ from typing import TYPE_CHECKING, Any, ClassVar, Protocol
 import numpy as np
 import onnx_ir as ir
 
+from edgec.errors import BackendError
+
 if TYPE_CHECKING:
     from edgec.artifact import Artifact
     from edgec.pipeline import PassContext, PipelineResult
@@ -65,3 +67,25 @@ def measure_latency(executable, inputs: dict[str, np.ndarray], *, runs: int = 5)
     executable.run(inputs)
     times = [executable.run(inputs).host_seconds for _ in range(max(1, runs))]
     return {"median_ms": float(np.median(times) * 1e3), "min_ms": float(np.min(times) * 1e3), "runs": len(times)}
+
+
+def value_shapes(values) -> dict[str, list[int]]:
+    """Static shapes of graph inputs or outputs (symbolic dims as -1)."""
+    shapes = {}
+    for v in values:
+        dims = v.shape.dims if v.shape is not None else ()
+        shapes[v.name] = [d if isinstance(d, int) else -1 for d in dims]
+    return shapes
+
+
+def check_inputs(inputs: dict[str, np.ndarray], expected: dict[str, tuple[int, ...]]) -> None:
+    """Raise a BackendError naming the first missing, unknown or misshapen input."""
+    for name in inputs:
+        if name not in expected:
+            raise BackendError(f"unknown input {name!r}; the model takes {', '.join(expected)}")
+    for name, shape in expected.items():
+        if name not in inputs:
+            raise BackendError(f"missing input {name!r} of shape {list(shape)}")
+        got = tuple(np.shape(inputs[name]))
+        if len(got) != len(shape) or any(s not in (-1, g) for s, g in zip(shape, got)):
+            raise BackendError(f"input {name!r} has shape {list(got)}, the model expects {list(shape)}")

@@ -11,32 +11,10 @@ import onnx_ir as ir
 
 from edgec import ir as eir
 from edgec.artifact import Artifact, write_program
-from edgec.backends.base import RunResult
+from edgec.backends.base import RunResult, check_inputs, value_shapes
 from edgec.errors import BackendError
 from edgec.pipeline import PassContext, PipelineResult
 from edgec.report import CompileReport
-
-
-def value_shapes(values) -> dict[str, list[int]]:
-    """Static shapes of graph inputs or outputs (symbolic dims as -1)."""
-    shapes = {}
-    for v in values:
-        dims = v.shape.dims if v.shape is not None else ()
-        shapes[v.name] = [d if isinstance(d, int) else -1 for d in dims]
-    return shapes
-
-
-def check_inputs(inputs: dict[str, np.ndarray], expected: dict[str, tuple[int, ...]]) -> None:
-    """Raise a BackendError naming the first missing, unknown or misshapen input."""
-    for name in inputs:
-        if name not in expected:
-            raise BackendError(f"unknown input {name!r}; the model takes {', '.join(expected)}")
-    for name, shape in expected.items():
-        if name not in inputs:
-            raise BackendError(f"missing input {name!r} of shape {list(shape)}")
-        got = tuple(np.shape(inputs[name]))
-        if len(got) != len(shape) or any(s not in (-1, g) for s, g in zip(shape, got)):
-            raise BackendError(f"input {name!r} has shape {list(got)}, the model expects {list(shape)}")
 
 
 class OnnxRuntimeExecutable:

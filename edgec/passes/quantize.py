@@ -475,7 +475,6 @@ def choose_scales(
         nq = NodeQuant(**{**asdict(nq), "weight": None, "bias": None, "consts": {}})
         node = _node_by_name(g, name)
         if nq.kind == "integer":
-            qmax = qmax_of(nq.dtype)
             for i, x in enumerate(node.input):
                 if not x or x not in g.constants or not g.is_float(x):
                     continue

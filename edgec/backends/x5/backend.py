@@ -32,7 +32,7 @@ import onnx_ir as ir
 from edgec import ir as eir
 from edgec.analysis import model_macs, param_count
 from edgec.artifact import Artifact, write_program
-from edgec.backends.base import RunResult
+from edgec.backends.base import RunResult, check_inputs, value_shapes
 from edgec.backends.x5.cost import CostModel, Estimate, load_hardware
 from edgec.backends.x5.trace import write_trace
 from edgec.errors import BackendError
@@ -41,26 +41,6 @@ from edgec.report import CompileReport
 
 DEFAULT_DTYPE = "int16"
 QUANT_METHOD = "none (no quantize pass: float path, int16 costed)"
-
-
-def _value_shapes(values) -> dict[str, list[int]]:
-    shapes = {}
-    for v in values:
-        dims = v.shape.dims if v.shape is not None else ()
-        shapes[v.name] = [d if isinstance(d, int) else -1 for d in dims]
-    return shapes
-
-
-def _check_inputs(inputs: dict[str, np.ndarray], expected: dict[str, list[int]]) -> None:
-    for name in inputs:
-        if name not in expected:
-            raise BackendError(f"unknown input {name!r}; the model takes {', '.join(expected)}")
-    for name, shape in expected.items():
-        if name not in inputs:
-            raise BackendError(f"missing input {name!r} of shape {list(shape)}")
-        got = tuple(np.shape(inputs[name]))
-        if len(got) != len(shape) or any(s not in (-1, g) for s, g in zip(shape, got)):
-            raise BackendError(f"input {name!r} has shape {list(got)}, the model expects {list(shape)}")
 
 
 class X5Executable:
@@ -90,7 +70,7 @@ class X5Executable:
 
     def run(self, inputs: dict[str, np.ndarray]) -> RunResult:
         if self._shapes:
-            _check_inputs(inputs, self._shapes)
+            check_inputs(inputs, self._shapes)
         start = time.perf_counter()
         outputs = self.program.run(inputs, runner=self.runner)
         elapsed = time.perf_counter() - start
@@ -166,8 +146,8 @@ class X5Backend:
         eir.save_model(model, out_dir / "optimized_float.onnx")
         segments = SegmentedProgram(model, partition).save(out_dir)
         quant_files = quant.save(out_dir) if quant is not None else {}
-        inputs = _value_shapes(v for v in model.graph.inputs if not v.is_initializer())
-        outputs = _value_shapes(model.graph.outputs)
+        inputs = value_shapes(v for v in model.graph.inputs if not v.is_initializer())
+        outputs = value_shapes(model.graph.outputs)
         write_program(
             out_dir, self.name,
             inputs=inputs, outputs=outputs, segments=segments, dtype=self.dtype,
@@ -224,8 +204,8 @@ class X5Backend:
             diagnostics=pipeline.diagnostics,
         )
         report.notes += [
-            f"latency is the simulator's estimate for the RDK X5 (hardware constants: "
-            f"edgec/backends/x5/hardware.json, fit in docs/x5-cost-model.md), not a measurement",
+            "latency is the simulator's estimate for the RDK X5 (hardware constants: "
+            "edgec/backends/x5/hardware.json, fit in docs/x5-cost-model.md), not a measurement",
             f"model: {model_macs(model) / 1e6:,.1f} MMACs, {param_count(model):,} parameters",
         ]
         quant = ctx.analyses.get("quantization")

@@ -284,7 +284,7 @@ def _mac_shape(node: ir.Node) -> tuple[int, int]:
         if op == "ConvTranspose":
             return (w[0] * taps, w[1])
         return (w[1] * taps, w[0])
-    a, b = static_shape(node.inputs[0]), static_shape(node.inputs[1] if len(node.inputs) > 1 else None)
+    a = static_shape(node.inputs[0])
     out = static_shape(node.outputs[0])
     if a is None or out is None or not a or not out:
         return (0, 0)

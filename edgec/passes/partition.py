@@ -481,6 +481,8 @@ def _value_nbytes(value: ir.Value) -> tuple[int, int]:
     if shape is None or not all(isinstance(d, int) for d in shape.dims):
         return 0, 0
     elements = math.prod(shape.dims)
+    if value.dtype == ir.DataType.STRING:  # strings have no fixed size: count 8 bytes (a pointer) each
+        return elements, 8 * elements
     itemsize = value.dtype.itemsize if value.dtype is not None else 4
     return elements, int(math.ceil(elements * itemsize))
 

@@ -52,3 +52,42 @@ def test_int16_path_stays_close_to_float_and_to_the_oracle(zoo_model, tmp_path, 
     for key, ref in reference.items():
         assert _cosine(simulated[key], ref) >= 0.999, key
         assert _cosine(simulated[key], oracle[key]) >= 0.999, key
+
+
+def test_every_runnable_onnx_backend_model_keeps_its_outputs(tmp_path):
+    """optimized_float.onnx of every model shipped with onnx that onnxruntime runs."""
+    from backend_data import iter_cases
+
+    import onnxruntime as ort
+
+    ort.set_default_logger_severity(3)
+    passed, failures, not_runnable = [], {}, 0
+    for index, case in enumerate(iter_cases()):
+        try:
+            session = eir.ort_session(case.model_path)
+            names = {i.name for i in session.get_inputs()}
+            inputs = {k: v for k, v in case.inputs.items() if k in names}
+            reference = eir.run_model(session, inputs)
+        except Exception:  # the original does not run in onnxruntime: out of scope
+            not_runnable += 1
+            continue
+        try:
+            art = compile_model(case.model_path, "x5", tmp_path / f"m{index}", disable=["quantize"])
+            out = eir.run_model(eir.load_model(art.path / "optimized_float.onnx"), inputs)
+            for key, ref in reference.items():
+                ref, got = np.asarray(ref), np.asarray(out[key])
+                assert got.shape == ref.shape, key
+                if ref.dtype.kind in "fc" and ref.size:
+                    finite = np.isfinite(ref)
+                    assert np.array_equal(finite, np.isfinite(got)), key
+                    scale = np.max(np.abs(ref[finite]), initial=0.0)
+                    assert np.max(np.abs(got[finite] - ref[finite]), initial=0.0) <= 1e-4 * max(scale, 1e-30), key
+                else:
+                    assert np.array_equal(got, ref), key
+            passed.append(case.name)
+        except Exception as exc:
+            failures[case.name] = f"{type(exc).__name__}: {exc}"[:300]
+    print(f"\noptimized_float.onnx: {len(passed)} models keep their outputs, {len(failures)} fail, "
+          f"{not_runnable} not runnable in onnxruntime")
+    assert not failures, failures
+    assert len(passed) >= 100

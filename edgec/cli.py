@@ -45,7 +45,7 @@ def resolve_model(model: str, status) -> Path:
         raise OptionError(f"the bundled models need torch: pip install 'edgec[torch]' ({exc})") from None
     if name not in ZOO:
         raise OptionError(f"unknown bundled model {name!r}; available: {', '.join(sorted(ZOO))}")
-    path = zoo_cache_dir() / f"{name}.onnx"
+    path = zoo_cache_dir() / f"{name}-{_zoo_digest()}.onnx"  # a new export when the zoo's code changes
     if not path.exists():
         status(f"exporting the bundled model {name!r} from torch to {path}")
         path.parent.mkdir(parents=True, exist_ok=True)
@@ -53,6 +53,17 @@ def resolve_model(model: str, status) -> Path:
         export_onnx(name, tmp)
         tmp.rename(path)
     return path
+
+
+def _zoo_digest() -> str:
+    import hashlib
+
+    import edgec.zoo
+
+    digest = hashlib.sha1()
+    for source in sorted(Path(edgec.zoo.__file__).parent.glob("*.py")):
+        digest.update(source.read_bytes())
+    return digest.hexdigest()[:12]
 
 
 class _Status:

@@ -1,0 +1,344 @@
+"""The paper's three deployment scenarios on a simulated ALOHA task, same seeds for each.
+
+    python examples/aloha/evaluate.py --task transfer_cube \
+        --artifact out/aloha/transfer_cube/x5 --paper-artifact out/aloha/act-x5 \
+        --episodes 25 --workers 2 --out examples/aloha/results/transfer_cube
+
+Scenarios (every one at the demonstrations' rate, 50 Hz: a control step is t3 + t4 =
+0.001 + 0.019 s of virtual time, and the physics advances in lockstep with the
+:class:`~edgec.runtime.VirtualClock` through :class:`edgec.sim.robot.AlohaRobot`):
+
+- ``PC``: the float ONNX in onnxruntime, ACT's temporal ensemble (a prediction every
+  step, the loop waits for it), the PC profile of the paper's Table IV
+  (t1 0.013 s observation, t2 0.012 s prediction);
+- ``X5 baseline``: the int16 artifact, ``Synchronous`` (a prediction every step, the
+  arm holding its last command while it runs), t1 0.017 s (Table IV) and t2 the X5
+  simulator's latency estimate;
+- ``X5 TEDA``: the same model and latency under TEDA (predictions run while the arm
+  moves; the D stale actions of each chunk are dropped).
+
+The X5 rows run twice: with the estimate for the trained model (read from ``--artifact``)
+and with the estimate for the paper-size ACT (480x640, chunk 25, read from
+``--paper-artifact``, an ``edgec compile --target x5`` of ``zoo:act``; ``--paper-latency``
+if none). Each row says which latency it used.
+
+The int16 model runs as the artifact's QDQ graph (``quantized.onnx``) in onnxruntime
+(``--x5-runner qdq``, the default, ~10x faster) or in the X5 integer simulator
+(``--x5-runner intsim``); ``deploy.py`` shows both give the same e1.
+
+Writes ``episodes.jsonl`` (one line per episode, appended as they finish, so a cut
+run keeps what it did; ``--resume`` skips those), ``results.json``, ``results.md``
+(Table V-like), ``success.png`` and ``chunks_<scenario>.png`` (executed actions with
+each chunk's predictions, the first seed).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import os
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+os.environ.setdefault("MUJOCO_GL", "egl")
+os.environ.setdefault("OMP_NUM_THREADS", "1")
+
+import numpy as np  # noqa: E402
+
+PERIOD_S = 0.02  # gym-aloha's control period (50 Hz), the demonstrations' rate
+T3_S = 0.001
+T4_S = PERIOD_S - T3_S
+PC_T1, PC_T2 = 0.013, 0.012  # Table IV, PC
+X5_T1 = 0.017  # Table IV, X5 observation
+REWARD_NAMES = {
+    "transfer_cube": ["touch (right)", "lifted", "touch (left)", "transferred"],
+    "insertion": ["both touch", "both lifted", "peg touches socket", "inserted"],
+}
+
+
+@dataclass(frozen=True)
+class Scenario:
+    name: str
+    platform: str  # PC or X5
+    scheduler: str  # ensemble, synchronous, teda
+    t1: float
+    t2: float
+    latency_source: str
+
+    def to_dict(self) -> dict:
+        return self.__dict__.copy()
+
+
+def artifact_latency(path) -> float | None:
+    program = Path(path) / "program.json"
+    if not program.is_file():
+        return None
+    ms = json.loads(program.read_text()).get("predicted_latency_ms")
+    return None if ms is None else float(ms) / 1e3
+
+
+def scenarios(trained_s: float, paper_s: float | None, paper_source: str,
+              only: list[str] | None = None) -> list[Scenario]:
+    out = [Scenario("PC", "PC", "ensemble", PC_T1, PC_T2, "Table IV (PC)")]
+    lat = [("est", trained_s, "x5 estimate, trained model")]
+    if paper_s is not None:
+        lat.append(("paper", paper_s, paper_source))
+    for tag, t2, source in lat:
+        out.append(Scenario(f"X5 baseline @{tag}", "X5", "synchronous", X5_T1, t2, source))
+        out.append(Scenario(f"X5 TEDA @{tag}", "X5", "teda", X5_T1, t2, source))
+    if only:
+        out = [s for s in out if any(s.name.startswith(o) or s.name == o for o in only)]
+    return out
+
+
+# ----------------------------------------------------------------------------- worker
+
+_CACHE: dict = {}
+
+
+def _session(path: str, qdq: bool):
+    import onnxruntime as ort
+
+    key = ("session", path)
+    if key not in _CACHE:
+        if qdq:
+            from edgec.passes.quantize import oracle_session
+
+            _CACHE[key] = oracle_session(path, threads=1)
+        else:
+            opts = ort.SessionOptions()
+            opts.intra_op_num_threads = 1
+            opts.inter_op_num_threads = 1
+            opts.log_severity_level = 3
+            _CACHE[key] = ort.InferenceSession(path, opts, providers=["CPUExecutionProvider"])
+    return _CACHE[key]
+
+
+def _policy(scn: Scenario, cfg: dict):
+    from edgec.runtime.policy import ArtifactPolicy, OnnxPolicy
+
+    art = Path(cfg["artifact"])
+    if scn.platform == "PC":
+        return OnnxPolicy(_session(str(art / "model.onnx"), qdq=False))
+    if cfg["x5_runner"] == "qdq":
+        return OnnxPolicy(_session(str(art / "quantized.onnx"), qdq=True))
+    key = ("intsim", str(art))
+    if key not in _CACHE:
+        from edgec.artifact import load_artifact
+
+        _CACHE[key] = ArtifactPolicy(load_artifact(art).load_executable())
+    return _CACHE[key]
+
+
+def _robot(task: str, render: dict):
+    from edgec.sim.aloha import RenderConfig
+    from edgec.sim.robot import AlohaRobot
+
+    key = ("robot", task)
+    if key not in _CACHE:
+        _CACHE[key] = AlohaRobot(task, RenderConfig(**render))
+    return _CACHE[key]
+
+
+def run_episode(scn: Scenario, seed: int, cfg: dict, plot: str | None = None) -> dict:
+    """One episode of ``scn`` from ``seed``: the robot's result plus the loop's figures."""
+    from edgec.runtime import TEDA, ControlLoop, LoopConfig, Synchronous, TemporalEnsemble, VirtualClock
+
+    t0 = time.perf_counter()
+    robot = _robot(cfg["task"], cfg["render"])
+    robot.reset(seed)
+    scheduler = {"ensemble": lambda: TemporalEnsemble(m=cfg["m"]),
+                 "synchronous": lambda: Synchronous(),
+                 "teda": lambda: TEDA(m=cfg["m"])}[scn.scheduler]()
+    clock = VirtualClock(predict_s=scn.t2, observe_s=scn.t1, communicate_s=T3_S, execute_s=T4_S,
+                         on_advance=robot.advance)
+    loop = ControlLoop(_policy(scn, cfg), scheduler, clock, robot,
+                       LoopConfig(keep_chunks=plot is not None))
+    report = loop.run(cfg["steps"])
+    s = report.summary()
+    if plot:
+        report.plot(plot, dims=cfg["plot_dims"])
+    res = robot.result()
+    res.update({
+        "scenario": scn.name, "steps": s["steps"], "time_per_step_s": s["time_per_step_s"],
+        "t1_s": s["t1_s"], "t2_s": s["t2_s"], "t3_s": s["t3_s"], "t4_s": s["t4_s"],
+        "predictions": s["predictions"], "dropped_actions": s["dropped_actions"],
+        "underruns": s["underruns"], "mean_ensemble_size": s["mean_ensemble_size"],
+        "delay_steps": s["delay_steps"], "mean_abs_jerk": s["smoothness"]["mean_abs_jerk"],
+        "mean_abs_delta": s["smoothness"]["mean_abs_delta"], "faults": s["faults"],
+        "wall_s": time.perf_counter() - t0,
+    })
+    return res
+
+
+def _job(args):
+    scn_dict, seed, cfg, plot = args
+    return run_episode(Scenario(**scn_dict), seed, cfg, plot)
+
+
+# ----------------------------------------------------------------------------- summary
+
+
+def summarize(episodes: list[dict], scns: list[Scenario], task: str) -> list[dict]:
+    rows = []
+    for scn in scns:
+        eps = [e for e in episodes if e["scenario"] == scn.name]
+        if not eps:
+            continue
+        n = len(eps)
+        success = [100.0 * sum(e["max_reward"] >= lvl for e in eps) / n for lvl in range(1, 5)]
+        done = [e for e in eps if e["success"]]
+        rows.append({
+            "scenario": scn.name, "platform": scn.platform, "scheduler": scn.scheduler,
+            "t1_s": scn.t1, "t2_s": scn.t2, "latency_source": scn.latency_source,
+            "episodes": n, "seeds": sorted(e["seed"] for e in eps),
+            "success_pct": dict(zip(REWARD_NAMES[task], success)),
+            "completion_time_s": float(np.mean([e["reached"]["4"]["time_s"] for e in done])) if done else None,
+            "completion_steps": float(np.mean([e["reached"]["4"]["command"] for e in done])) if done else None,
+            "mean_abs_jerk": float(np.mean([e["mean_abs_jerk"] for e in eps])),
+            "time_per_step_s": float(np.mean([e["time_per_step_s"] for e in eps])),
+            "predictions_per_episode": float(np.mean([e["predictions"] for e in eps])),
+            "dropped_per_episode": float(np.mean([e["dropped_actions"] for e in eps])),
+            "wall_s_per_episode": float(np.mean([e["wall_s"] for e in eps])),
+        })
+    return rows
+
+
+def markdown(rows: list[dict], task: str) -> str:
+    names = REWARD_NAMES[task]
+    head = ["scenario", "t2 (s)", "latency from", "n"] + [f"{i + 1}: {n}" for i, n in enumerate(names)] + [
+        "completion (s)", "completion (steps)", "mean abs jerk", "time/step (s)"]
+    lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
+    for r in rows:
+        ct = "-" if r["completion_time_s"] is None else f"{r['completion_time_s']:.2f}"
+        cs = "-" if r["completion_steps"] is None else f"{r['completion_steps']:.0f}"
+        cells = [r["scenario"], f"{r['t2_s']:.4f}", r["latency_source"], str(r["episodes"])]
+        cells += [f"{v:.0f}" for v in r["success_pct"].values()]
+        cells += [ct, cs, f"{r['mean_abs_jerk']:.2e}", f"{r['time_per_step_s']:.3f}"]
+        lines.append("| " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def plot_success(rows: list[dict], task: str, path: Path) -> None:
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    names = REWARD_NAMES[task]
+    fig, ax = plt.subplots(figsize=(8, 3.4))
+    width = 0.8 / max(len(rows), 1)
+    for i, r in enumerate(rows):
+        x = np.arange(len(names)) + (i - (len(rows) - 1) / 2) * width
+        ax.bar(x, list(r["success_pct"].values()), width, label=f"{r['scenario']} (t2 {r['t2_s']:.3f} s)")
+    ax.set_xticks(np.arange(len(names)), [f"{i + 1}: {n}" for i, n in enumerate(names)])
+    ax.set_ylabel("success (%)")
+    ax.set_ylim(0, 105)
+    ax.set_title(f"{task}: subtasks reached, {rows[0]['episodes'] if rows else 0} episodes per scenario")
+    ax.legend(fontsize=7, loc="upper right")
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+
+
+# ----------------------------------------------------------------------------- main
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--task", default="transfer_cube")
+    ap.add_argument("--artifact", required=True, help="x5 artifact of the trained policy (deploy.py)")
+    ap.add_argument("--paper-artifact", default=None, help="x5 artifact of zoo:act (its latency)")
+    ap.add_argument("--paper-latency", type=float, default=None,
+                    help="latency of the paper-size ACT when there is no --paper-artifact")
+    ap.add_argument("--episodes", type=int, default=25)
+    ap.add_argument("--seed", type=int, default=1000, help="first seed (demonstrations: 0-49)")
+    ap.add_argument("--steps", type=int, default=300, help="control steps per episode")
+    ap.add_argument("--m", type=float, default=0.01, help="ensemble weight exp(-m i)")
+    ap.add_argument("--scenarios", nargs="*", default=None, help="run only these (name prefixes)")
+    ap.add_argument("--x5-runner", choices=("qdq", "intsim"), default="qdq")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--plot-dims", type=int, nargs="*", default=[7, 8, 9, 13],
+                    help="action dims in the chunk plots (default: right arm waist, shoulder, elbow, gripper)")
+    ap.add_argument("--data", default=None,
+                    help="the demonstrations (their meta.json gives the render settings; "
+                         "default examples/aloha/data/TASK)")
+    ap.add_argument("--out", required=True)
+    ap.add_argument("--resume", action="store_true")
+    args = ap.parse_args(argv)
+
+    from edgec.sim.dataset import read_meta
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    trained_s = artifact_latency(args.artifact)
+    if trained_s is None:
+        raise SystemExit(f"{args.artifact}: no predicted_latency_ms in program.json (compile for x5)")
+    paper_s, paper_source = None, ""
+    if args.paper_artifact:
+        paper_s = artifact_latency(args.paper_artifact)
+        paper_source = f"x5 estimate, zoo:act ({Path(args.paper_artifact).name})"
+    if paper_s is None and args.paper_latency is not None:
+        paper_s, paper_source = args.paper_latency, "given (--paper-latency)"
+    scns = scenarios(trained_s, paper_s, paper_source, args.scenarios)
+    # the demonstrations' render settings (the policy must see what it was trained on)
+    data = Path(args.data or f"examples/aloha/data/{args.task}")
+    render = {"height": 240, "width": 320, "shadowsize": 1024, "offsamples": 0}
+    if (data / "meta.json").is_file():
+        render = read_meta(data)["render"]
+    cfg = {"task": args.task, "artifact": str(args.artifact), "x5_runner": args.x5_runner,
+           "steps": args.steps, "m": args.m, "render": render, "plot_dims": args.plot_dims}
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    ep_path = out / "episodes.jsonl"
+    done: list[dict] = []
+    if args.resume and ep_path.is_file():
+        done = [json.loads(line) for line in ep_path.read_text().splitlines() if line.strip()]
+    elif ep_path.exists():
+        ep_path.unlink()
+    have = {(e["scenario"], e["seed"]) for e in done}
+    jobs = []
+    for seed in seeds:  # seed-major: a cut run still compares the scenarios on the same seeds
+        for scn in scns:
+            if (scn.name, seed) in have:
+                continue
+            slug = scn.name.replace(" ", "_").replace("@", "")
+            plot = str(out / f"chunks_{slug}.png") if seed == seeds[0] else None
+            jobs.append((scn.to_dict(), seed, cfg, plot))
+    print(f"{len(jobs)} episodes to run ({len(scns)} scenarios x {len(seeds)} seeds, "
+          f"{len(have)} done); trained-model latency {trained_s:.4f} s, paper-size {paper_s}", flush=True)
+    t0 = time.perf_counter()
+    with open(ep_path, "a") as log:
+        def record(res):
+            done.append(res)
+            log.write(json.dumps(res) + "\n")
+            log.flush()
+            print(f"[{time.perf_counter() - t0:7.1f} s] {res['scenario']:<18} seed {res['seed']}: "
+                  f"max reward {res['max_reward']:.0f}, {res['steps']} steps, {res['wall_s']:.1f} s", flush=True)
+
+        if args.workers > 1:
+            ctx = mp.get_context("spawn")
+            with ctx.Pool(args.workers, maxtasksperchild=None) as pool:
+                for res in pool.imap_unordered(_job, jobs):
+                    record(res)
+        else:
+            for job in jobs:
+                record(_job(job))
+    rows = summarize(done, scns, args.task)
+    result = {
+        "task": args.task, "artifact": str(args.artifact), "x5_runner": args.x5_runner,
+        "period_s": PERIOD_S, "t3_s": T3_S, "t4_s": T4_S, "steps": args.steps, "m": args.m,
+        "seeds": seeds, "render": render, "scenarios": [s.to_dict() for s in scns],
+        "rows": rows, "wall_s": time.perf_counter() - t0,
+    }
+    (out / "results.json").write_text(json.dumps(result, indent=1) + "\n")
+    (out / "results.md").write_text(markdown(rows, args.task))
+    if rows:
+        plot_success(rows, args.task, out / "success.png")
+    print(markdown(rows, args.task))
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

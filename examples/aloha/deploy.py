@@ -1,7 +1,7 @@
 """Deploy a trained ALOHA policy to the X5: export, compile (int16), measure e0/e1.
 
     python examples/aloha/deploy.py --weights examples/aloha/weights/transfer_cube.pt \
-        --data examples/aloha/data/transfer_cube --out out/aloha/transfer_cube --paper-act
+        --data examples/aloha/data/transfer_cube --out out/aloha/transfer_cube --paper-act out/aloha/act-x5
 
 1. Export :class:`edgec.sim.act_policy.AlohaACT` (normalisation and the 2x image pool
    inside) to ``OUT/policy.onnx``: inputs ``qpos`` [1, 14] and ``image``
@@ -17,7 +17,7 @@
    artifact's QDQ graph in onnxruntime beside it.
 5. With ``--paper-act``: ``zoo:act`` (the paper-size ACT: 480x640, chunk 25) compiled for
    the x5 (``simplify,isu,partition``: the int16 cost model), so ``evaluate.py`` reads its
-   latency estimate from ``OUT/act-x5/program.json``.
+   latency estimate from ``DIR/program.json``.
 
 Writes ``OUT/deploy.json`` (e0, e1, accuracies, latency estimates, timings).
 """
@@ -59,15 +59,14 @@ def observation_set(data, indices, every: int, chunk: int | None, camera: str, l
     return out
 
 
-def compile_paper_act(out: Path) -> float | None:
+def compile_paper_act(art_dir: Path) -> float | None:
     """zoo:act (paper size) for the x5 cost model; its predicted latency in seconds."""
+    from edgec.cli import resolve_model
     from edgec.compiler import compile_model
-    from edgec.zoo.export import export_onnx as zoo_export
 
-    art_dir = out / "act-x5"
     program = art_dir / "program.json"
     if not program.is_file():
-        onnx_path = zoo_export("act", out / "act.onnx", check=False)
+        onnx_path = resolve_model("zoo:act", print)  # exported once, cached like `edgec compile`
         compile_model(onnx_path, "x5", art_dir, passes=["simplify", "isu", "partition"])
     ms = json.loads(program.read_text()).get("predicted_latency_ms")
     return None if ms is None else ms / 1e3
@@ -81,7 +80,8 @@ def main(argv=None) -> int:
     ap.add_argument("--calib-samples", type=int, default=32)
     ap.add_argument("--eval-every", type=int, default=25, help="held-out observations every N steps")
     ap.add_argument("--eval-episodes", type=int, default=None, help="held-out episodes (default: all untrained)")
-    ap.add_argument("--paper-act", action="store_true", help="also compile zoo:act for its latency")
+    ap.add_argument("--paper-act", default=None, metavar="DIR",
+                    help="also compile zoo:act for the x5 into DIR (kept; reused when there) for its latency")
     args = ap.parse_args(argv)
 
     from edgec.accuracy import evaluate_artifact
@@ -131,8 +131,8 @@ def main(argv=None) -> int:
     }
     if args.paper_act:
         t = time.perf_counter()
-        result["paper_act_artifact"] = str(out / "act-x5")
-        result["paper_act_latency_s"] = compile_paper_act(out)
+        result["paper_act_artifact"] = str(args.paper_act)
+        result["paper_act_latency_s"] = compile_paper_act(Path(args.paper_act))
         timings["paper_act_s"] = time.perf_counter() - t
     result["timings"] = {k: round(v, 1) for k, v in timings.items()}
     result["wall_s"] = round(time.perf_counter() - t_all, 1)

@@ -76,7 +76,7 @@ class AlohaRobot:
 
     def advance(self, dt: float) -> None:
         self._debt += dt
-        n = int(math.floor(self._debt / self.physics_dt + 1e-6))
+        n = math.floor(self._debt / self.physics_dt + 1e-6)
         if n <= 0:
             return
         physics = self.sim.physics

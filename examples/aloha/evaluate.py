@@ -45,7 +45,7 @@ from pathlib import Path
 os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
-import numpy as np  # noqa: E402
+import numpy as np
 
 PERIOD_S = 0.02  # gym-aloha's control period (50 Hz), the demonstrations' rate
 T3_S = 0.001
@@ -144,7 +144,14 @@ def _robot(task: str, render: dict):
 
 def run_episode(scn: Scenario, seed: int, cfg: dict, plot: str | None = None) -> dict:
     """One episode of ``scn`` from ``seed``: the robot's result plus the loop's figures."""
-    from edgec.runtime import TEDA, ControlLoop, LoopConfig, Synchronous, TemporalEnsemble, VirtualClock
+    from edgec.runtime import (
+        TEDA,
+        ControlLoop,
+        LoopConfig,
+        Synchronous,
+        TemporalEnsemble,
+        VirtualClock,
+    )
 
     t0 = time.perf_counter()
     robot = _robot(cfg["task"], cfg["render"])

@@ -20,7 +20,6 @@ from __future__ import annotations
 import argparse
 import dataclasses
 import json
-import math
 import time
 from pathlib import Path
 
@@ -160,7 +159,7 @@ def main(argv=None) -> int:
             save_policy(args.weights, policy, extra)
 
     budget = args.minutes * 60.0
-    log = open(out / "log.jsonl", "a")
+    log = open(out / "log.jsonl", "a")  # noqa: SIM115 - open for the whole run, closed below
     policy.train()
     window: list[dict] = []
     last: dict = {}
@@ -194,6 +193,7 @@ def main(argv=None) -> int:
     if window:
         last = {k: float(np.mean([w[k] for w in window])) for k in window[0]}
     save(last)
+    log.close()
     print(f"done: {step} steps, {trained_s / 60:.1f} min of training, last {last}", flush=True)
     return 0
 

@@ -15,19 +15,19 @@ from pathlib import Path
 
 os.environ.setdefault("MUJOCO_GL", "egl")
 
-import gym_aloha  # noqa: E402,F401  - the sim extra must be installed
-import numpy as np  # noqa: E402
+import gym_aloha  # noqa: F401  - the sim extra must be installed
+import numpy as np
 
-from edgec.sim.aloha import RenderConfig  # noqa: E402
-from edgec.sim.collect import collect_episode  # noqa: E402
-from edgec.sim.dataset import write_episode, write_meta  # noqa: E402
+from edgec.sim.aloha import RenderConfig
+from edgec.sim.collect import collect_episode
+from edgec.sim.dataset import write_episode, write_meta
 
 EXAMPLES = Path(__file__).resolve().parents[2] / "examples" / "aloha"
 sys.path.insert(0, str(EXAMPLES))
 
-import deploy  # noqa: E402
-import evaluate  # noqa: E402
-import train  # noqa: E402
+import deploy
+import evaluate
+import train
 
 RENDER = RenderConfig(height=64, width=96)
 STEPS = 24

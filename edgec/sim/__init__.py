@@ -9,6 +9,12 @@ Needs the ``sim`` extra (gym-aloha, which brings mujoco and dm_control).
 - :mod:`edgec.sim.scripted` holds the scripted experts (end-effector waypoints).
 - :mod:`edgec.sim.dataset` writes and reads the demonstration format (one ``.npz`` per
   episode plus JSON metadata).
+- :mod:`edgec.sim.act_policy` is an ACT policy for these tasks with the dataset's
+  normalisation and the image downsampling inside the model (raw simulator values in
+  and out), its float16 weight files and its ONNX export.
+- :mod:`edgec.sim.robot` adapts a task to :class:`edgec.runtime.ControlLoop`: physics in
+  lockstep with a :class:`~edgec.runtime.VirtualClock`, a frame rendered only when a
+  prediction is launched, the reward levels reached and when.
 
 The submodules import mujoco lazily through gym-aloha; importing :mod:`edgec.sim` itself
 costs nothing.

@@ -22,30 +22,12 @@ import numpy as np
 
 
 def per_node(proto, result, x):
-    from edgec.backends.x5 import intsim
-    from edgec.passes.quantize import build_qdq, oracle_session
+    """Overall share of quantized node outputs within one step of the oracle, and the worst node's."""
+    from edgec.backends.x5.intsim import per_node_match
 
-    qdq, dq = build_qdq(proto, result.params, extra_outputs=True)
-    oracle = oracle_session(qdq)
-    names = [o.name for o in oracle.get_outputs()]
-    values = dict(zip(names, oracle.run(names, x)))
-    program = intsim._SegmentProgram(proto, result.params)
-    env = dict(x)
-    within = total = 0
-    worst = 1.0
-    for step in program.steps:
-        for name in step.node.input:
-            if name in dq and dq[name] in values and name in result.params.tensors:
-                s = result.params.tensors[name]["scale"]
-                env[name] = intsim._Q(np.rint(values[dq[name]].astype(np.float64) / s), s)
-        step.run(env)
-        for name in step.node.output:
-            v = env.get(name)
-            if isinstance(v, intsim._Q) and name in dq and dq[name] in values:
-                ok = np.abs(v.q - np.rint(values[dq[name]].astype(np.float64) / v.scale)) <= 1
-                within += int(ok.sum())
-                total += ok.size
-                worst = min(worst, float(ok.mean()))
+    counts = per_node_match(proto, result, x).values()
+    within, total = sum(c[0] for c in counts), sum(c[1] for c in counts)
+    worst = min((w / t for w, t in counts if t), default=1.0)
     return within / max(total, 1), worst
 
 

@@ -8,9 +8,8 @@ import pytest
 from onnx import TensorProto, helper, numpy_helper
 
 from edgec import ir as eir
-from edgec.backends.x5 import intsim
-from edgec.backends.x5.intsim import IntegerSimulator, compare_to_oracle, conv2d_int
-from edgec.passes.quantize import QuantizeOptions, build_qdq, oracle_session, quantize_model
+from edgec.backends.x5.intsim import IntegerSimulator, compare_to_oracle, conv2d_int, per_node_match
+from edgec.passes.quantize import QuantizeOptions, oracle_session, quantize_model
 
 from quant_models import as_ir, conv_model, mlp_model, samples
 
@@ -54,35 +53,12 @@ def test_small_models_match_the_oracle(make, dtype):
             assert m["within_one_step"] >= 0.999, match
 
 
-def per_node_match(proto: onnx.ModelProto, result, x) -> dict[str, float]:
-    """Each quantized node fed the oracle's own inputs: share of outputs within one step of the oracle."""
-    qdq, dq = build_qdq(proto, result.params, extra_outputs=True)
-    oracle = oracle_session(qdq)
-    names = [o.name for o in oracle.get_outputs()]
-    values = dict(zip(names, oracle.run(names, x)))
-    program = intsim._SegmentProgram(proto, result.params)
-    env = dict(x)
-    rates = {}
-    for step in program.steps:
-        for name in step.node.input:
-            if name in dq and dq[name] in values and name in result.params.tensors:
-                s = result.params.tensors[name]["scale"]
-                env[name] = intsim._Q(np.rint(values[dq[name]].astype(np.float64) / s), s)
-        step.run(env)
-        for name in step.node.output:
-            v = env.get(name)
-            if isinstance(v, intsim._Q) and name in dq and dq[name] in values:
-                steps = np.abs(v.q - np.rint(values[dq[name]].astype(np.float64) / v.scale))
-                rates[name] = float(np.mean(steps <= 1.0 + 1e-6))
-    return rates
-
-
 def test_tiny_act_int16_per_node_and_end_to_end(tiny_act):
     model = eir.load_model(tiny_act)
     proto = onnx.load(tiny_act)
     result = quantize_model(model, "random", QuantizeOptions(progress=False, accuracy_samples=0, random_samples=4))
     x = eir.random_inputs(model, seed=5)
-    rates = per_node_match(proto, result, x)
+    rates = {name: within / total for name, (within, total) in per_node_match(proto, result, x).items()}
     assert len(rates) > 40 and min(rates.values()) == 1.0, sorted(rates.items(), key=lambda kv: kv[1])[:3]
     sim = IntegerSimulator(model, result.params)
     out = sim.run(x)

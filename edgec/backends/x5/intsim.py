@@ -502,3 +502,29 @@ def compare_to_oracle(sim_outputs: Mapping[str, np.ndarray], oracle_outputs: Map
         result[name] = {"within_one_step": float(np.mean(diff <= 1.0 + 1e-6)), "max_steps": float(diff.max()),
                         "step": step, "elements": int(diff.size)}
     return result
+
+
+def per_node_match(proto: onnx.ModelProto, result: Any, inputs: Mapping[str, np.ndarray]) -> dict[str, tuple[int, int]]:
+    """Each quantized node fed the oracle's own inputs: per output, (elements within one
+    step of the oracle, elements). ``result`` is the quantize pass's QuantizationResult."""
+    from edgec.passes.quantize import build_qdq, oracle_session
+
+    qdq, dq = build_qdq(proto, result.params, extra_outputs=True)
+    oracle = oracle_session(qdq)
+    names = [o.name for o in oracle.get_outputs()]
+    values = dict(zip(names, oracle.run(names, dict(inputs))))
+    program = _SegmentProgram(proto, result.params)
+    env = dict(inputs)
+    counts: dict[str, tuple[int, int]] = {}
+    for step in program.steps:
+        for name in step.node.input:
+            if name in dq and dq[name] in values and name in result.params.tensors:
+                scale = result.params.tensors[name]["scale"]
+                env[name] = _Q(np.rint(values[dq[name]].astype(np.float64) / scale), scale)
+        step.run(env)
+        for name in step.node.output:
+            v = env.get(name)
+            if isinstance(v, _Q) and name in dq and dq[name] in values:
+                steps = np.abs(v.q - np.rint(values[dq[name]].astype(np.float64) / v.scale))
+                counts[name] = (int(np.sum(steps <= 1.0 + 1e-6)), int(steps.size))
+    return counts

@@ -125,8 +125,7 @@ def default_registry(blocked: frozenset[str] | set[str] = frozenset()) -> Regist
 
 def reset() -> None:
     """Forget discovered plugins, so the next lookup scans entry points again."""
-    _default.clear()
-    metadata.distributions.cache_clear() if hasattr(metadata.distributions, "cache_clear") else None
     import importlib
 
-    importlib.invalidate_caches()
+    _default.clear()
+    importlib.invalidate_caches()  # path finders see dist-info directories added since

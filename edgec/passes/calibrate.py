@@ -488,7 +488,8 @@ class CalibrationStats:
 
 
 def _observer_model(source: Any, tensors: Sequence[str], histograms: bool) -> tuple[bytes, list[str]]:
-    """A copy of the model whose outputs are each tensor's ReduceMax(Abs(t)) (or the tensor itself)."""
+    """A copy of the model whose outputs are each tensor's ReduceMax and ReduceMin (two
+    outputs per tensor), or with ``histograms`` the tensor itself (one)."""
     import onnx
     from onnx import helper
 
@@ -509,13 +510,56 @@ def _observer_model(source: Any, tensors: Sequence[str], histograms: bool) -> tu
                 existing.add(name)
             outputs.append(name)
             continue
-        abs_name, max_name = f"__edgec_abs_{index}", f"__edgec_absmax_{index}"
-        graph.node.append(helper.make_node("Abs", [name], [abs_name], name=abs_name))
+        # max and min rather than max(abs): two reads of the tensor, no |t| copy written;
         # no axes: reduce over everything (the same in every opset)
-        graph.node.append(helper.make_node("ReduceMax", [abs_name], [max_name], name=max_name, keepdims=0))
-        graph.output.append(helper.make_empty_tensor_value_info(max_name))
-        outputs.append(max_name)
+        for op in ("ReduceMax", "ReduceMin"):
+            out = f"__edgec_{op.lower()}_{index}"
+            graph.node.append(helper.make_node(op, [name], [out], name=out, keepdims=0))
+            graph.output.append(helper.make_empty_tensor_value_info(out))
+            outputs.append(out)
     return proto.SerializeToString(), outputs
+
+
+class _Runner:
+    """Runs the observer session on a stream of samples, ``workers`` at a time, yielding
+    ``(sample, outputs)`` in sample order; at most ``workers`` samples are in flight, so
+    memory does not grow with their number."""
+
+    def __init__(self, session: Any, outputs: list[str], workers: int) -> None:
+        self.session, self.outputs, self.workers = session, outputs, workers
+        self.pool = None
+
+    def __enter__(self) -> _Runner:
+        if self.session is not None and self.workers > 1:
+            from concurrent.futures import ThreadPoolExecutor
+
+            self.pool = ThreadPoolExecutor(self.workers, thread_name_prefix="edgec-calib")
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        if self.pool is not None:
+            self.pool.shutdown(wait=True, cancel_futures=True)
+
+    def map(self, samples: Iterable[dict[str, np.ndarray]]) -> Iterator[tuple[dict[str, np.ndarray], Any]]:
+        if self.session is None:
+            for sample in samples:
+                yield sample, None
+            return
+        if self.pool is None:
+            for sample in samples:
+                yield sample, self.session.run(self.outputs, sample)
+            return
+        from collections import deque
+
+        pending: deque = deque()
+        for sample in samples:  # onnxruntime releases the GIL during run
+            pending.append((sample, self.pool.submit(self.session.run, self.outputs, sample)))
+            if len(pending) >= self.workers:
+                first, future = pending.popleft()
+                yield first, future.result()
+        while pending:
+            first, future = pending.popleft()
+            yield first, future.result()
 
 
 def _progress(total: int | None, enabled: bool):
@@ -561,35 +605,47 @@ def calibrate(
     hists = {t: HistogramObserver(bins) for t in tensors} if histograms else {}
     session = None
     output_names: list[str] = []
+    workers = 1
     if inner:
         data, output_names = _observer_model(proto if proto is not None else model, inner, histograms)
         options = ort.SessionOptions()
         options.log_severity_level = 3
+        # Samples are independent: ``workers`` single-threaded runs in flight use the cores
+        # better than one run split across them; an explicit ``threads`` keeps one run.
         if threads is not None:
             options.intra_op_num_threads = threads
+        else:
+            workers = max(1, min(2, os.cpu_count() or 1))
+            options.intra_op_num_threads = max(1, (os.cpu_count() or 1) // workers)
         session = ort.InferenceSession(data, sess_options=options, providers=["CPUExecutionProvider"])
         del data
     total = len(source) if hasattr(source, "__len__") and not isinstance(source, (str, os.PathLike, Mapping)) else None
     kept: list[dict[str, np.ndarray]] = []
     count = 0
-    with _progress(total, progress) as bar:
+
+    def observe(sample: dict[str, np.ndarray], results: list[np.ndarray] | None) -> None:
+        for name in input_names & set(tensors):
+            value = sample[name]
+            if value.dtype.kind == "f":
+                absmax[name].update(value)
+                if histograms:
+                    hists[name].update(value)
+        if results is None:
+            return
+        if histograms:
+            for name, value in zip(inner, results, strict=True):
+                absmax[name].update(value)
+                hists[name].update(value)
+        else:
+            for i, name in enumerate(inner):
+                absmax[name].update_amax(max(float(results[2 * i]), -float(results[2 * i + 1])))
+
+    samples = calibration_samples(source, specs, random_samples=random_samples, seed=seed)
+    with _progress(total, progress) as bar, _Runner(session, output_names, workers) as runner:
         task = bar.add_task("samples", total=total)
-        for sample in calibration_samples(source, specs, random_samples=random_samples, seed=seed):
-            for name in input_names & set(tensors):
-                value = sample[name]
-                if value.dtype.kind == "f":
-                    absmax[name].update(value)
-                    if histograms:
-                        hists[name].update(value)
-            if session is not None:
-                results = session.run(output_names, sample)
-                for name, value in zip(inner, results, strict=True):
-                    if histograms:
-                        absmax[name].update(value)
-                        hists[name].update(value)
-                    else:
-                        absmax[name].update_amax(float(value))
-                del results
+        for sample, results in runner.map(samples):
+            observe(sample, results)
+            del results
             if len(kept) < keep:
                 kept.append(sample)
             count += 1

@@ -27,7 +27,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from .resnet import resnet18_trunk
+from .resnet import TRUNKS
 
 __all__ = [
     "ACTConfig",
@@ -58,10 +58,13 @@ class ACTConfig:
     vae_enc_layers: int = 4
     dropout: float = 0.1
     kl_weight: float = 10.0
+    backbone: str = "resnet18"  # a key of edgec.zoo.resnet.TRUNKS
 
     def __post_init__(self) -> None:
         if self.cameras < 1:
             raise ValueError(f"ACTConfig.cameras must be >= 1, got {self.cameras}")
+        if self.backbone not in TRUNKS:
+            raise ValueError(f"ACTConfig.backbone must be one of {sorted(TRUNKS)}, got {self.backbone!r}")
         if self.hidden % self.heads:
             raise ValueError(f"ACTConfig.hidden ({self.hidden}) must divide by heads ({self.heads})")
         if self.hidden % 2:
@@ -247,7 +250,7 @@ class ACT(nn.Module):
             self.register_buffer(
                 "vae_encoder_pos_enc", sinusoidal_1d(2 + cfg.chunk_size, d)[None], persistent=False
             )
-        self.backbone = resnet18_trunk()
+        self.backbone = TRUNKS[cfg.backbone]()
         self.encoder = ACTEncoder(cfg, cfg.enc_layers)
         self.decoder = ACTDecoder(cfg)
         self.encoder_robot_state_input_proj = nn.Linear(cfg.state_dim, d)

@@ -3,6 +3,7 @@
 ``resnet18()`` is the 1000-class ImageNet classifier (11,689,512 parameters);
 ``resnet18_trunk()`` is the same network without its average pool and fully connected
 layer (11,176,512 parameters), the image backbone of ACT: [B,3,H,W] -> [B,512,H/32,W/32].
+``resnet10_narrow_trunk()`` is a smaller trunk of the same shape for CPU training.
 """
 
 from __future__ import annotations
@@ -10,7 +11,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-__all__ = ["BasicBlock", "ResNet", "resnet18", "resnet18_trunk"]
+__all__ = ["TRUNKS", "BasicBlock", "ResNet", "resnet10_narrow_trunk", "resnet18", "resnet18_trunk"]
 
 
 def _conv3x3(cin: int, cout: int, stride: int = 1) -> nn.Conv2d:
@@ -48,15 +49,15 @@ class ResNet(nn.Module):
         layers: tuple[int, int, int, int] = (2, 2, 2, 2),
         num_classes: int = 1000,
         include_top: bool = True,
+        widths: tuple[int, int, int, int] = (64, 128, 256, 512),
     ) -> None:
         super().__init__()
         self.include_top = include_top
-        self.conv1 = nn.Conv2d(3, 64, 7, stride=2, padding=3, bias=False)
-        self.bn1 = nn.BatchNorm2d(64)
+        cin = widths[0]
+        self.conv1 = nn.Conv2d(3, cin, 7, stride=2, padding=3, bias=False)
+        self.bn1 = nn.BatchNorm2d(cin)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
-        widths = (64, 128, 256, 512)
-        cin = 64
         for i, (w, n) in enumerate(zip(widths, layers)):
             blocks = []
             for j in range(n):
@@ -94,3 +95,13 @@ def resnet18(num_classes: int = 1000) -> ResNet:
 
 def resnet18_trunk() -> ResNet:
     return ResNet((2, 2, 2, 2), include_top=False)
+
+
+def resnet10_narrow_trunk() -> ResNet:
+    """One basic block per stage at half ResNet18's widths (32..256): the same stride-32
+    [B,256,H/32,W/32] feature map for about a ninth of ResNet18's MACs, for policies
+    trained from scratch on a CPU."""
+    return ResNet((1, 1, 1, 1), include_top=False, widths=(32, 64, 128, 256))
+
+
+TRUNKS = {"resnet18": resnet18_trunk, "resnet10-narrow": resnet10_narrow_trunk}

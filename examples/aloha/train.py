@@ -29,6 +29,7 @@ import torch
 from edgec.sim.act_policy import AlohaACT, save_policy
 from edgec.sim.dataset import iter_episodes, read_meta
 from edgec.zoo.act import ACTConfig
+from edgec.zoo.resnet import TRUNKS
 
 
 def load_data(data: str, holdout: int, limit: int | None = None, camera: str = "top",
@@ -79,6 +80,7 @@ def make_config(args, render_hw) -> ACTConfig:
         chunk_size=args.chunk, hidden=args.hidden, heads=args.heads, enc_layers=args.enc_layers,
         dec_layers=args.dec_layers, ff_dim=args.ff, latent_dim=32, use_vae=True,
         vae_enc_layers=args.vae_layers, dropout=0.1, kl_weight=args.kl_weight,
+        backbone=args.backbone,
     )
 
 
@@ -99,6 +101,8 @@ def main(argv=None) -> int:
     ap.add_argument("--vae-layers", type=int, default=4)
     ap.add_argument("--ff", type=int, default=512)
     ap.add_argument("--kl-weight", type=float, default=10.0)
+    ap.add_argument("--backbone", default="resnet10-narrow", choices=sorted(TRUNKS),
+                    help="image trunk (resnet18 is ACT's; resnet10-narrow trains ~5x faster on a CPU)")
     ap.add_argument("--pool", type=int, default=2, help="image downsampling inside the model")
     ap.add_argument("--holdout", type=int, default=5, help="last N episodes not trained on")
     ap.add_argument("--episodes", type=int, default=None, help="use only the first N episodes")

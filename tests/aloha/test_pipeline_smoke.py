@@ -52,7 +52,7 @@ def test_pipeline_smoke(tmp_path):
     assert train.main([
         "--data", str(data), "--out", str(run), "--steps", "3", "--batch", "2", "--chunk", "16",
         "--hidden", "32", "--heads", "2", "--enc-layers", "1", "--dec-layers", "1",
-        "--vae-layers", "1", "--ff", "64", "--holdout", "1", "--include-failed",
+        "--vae-layers", "1", "--ff", "64", "--holdout", "1", "--include-failed", "--backbone", "resnet18",
         "--log-every", "1", "--weights", str(weights), "--threads", "2",
     ]) == 0
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]

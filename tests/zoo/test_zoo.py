@@ -274,3 +274,20 @@ def test_cli_exports_with_overrides(tmp_path, capsys):
 def test_importing_the_zoo_package_does_not_import_torch():
     code = "import sys, edgec.zoo; assert 'torch' not in sys.modules; print('ok')"
     assert subprocess.run([sys.executable, "-c", code], capture_output=True, text=True).stdout.strip() == "ok"
+
+
+def test_act_backbone_choice():
+    from edgec.zoo.act import ACT, ACTConfig
+    from edgec.zoo.resnet import resnet10_narrow_trunk
+
+    trunk = resnet10_narrow_trunk().eval()
+    with torch.no_grad():
+        assert trunk(torch.zeros(1, 3, 120, 160)).shape == (1, 256, 4, 5)  # same stride as ResNet18
+    assert _meta_count(resnet10_narrow_trunk) < _meta_count(resnet18_trunk) // 4
+    cfg = ACTConfig(image_height=64, image_width=96, chunk_size=4, hidden=32, heads=2, ff_dim=32,
+                    enc_layers=1, vae_enc_layers=1, backbone="resnet10-narrow")
+    model = ACT(cfg).eval()
+    with torch.no_grad():
+        assert model(torch.zeros(1, 14), torch.zeros(1, 3, 64, 96))[0].shape == (1, 4, 14)
+    with pytest.raises(ValueError, match="backbone"):
+        ACTConfig(backbone="vgg")

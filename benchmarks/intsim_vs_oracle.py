@@ -7,18 +7,38 @@ its outputs within one step (what the simulator's arithmetic is checked by); (3)
 simulator's run time against the float model in onnxruntime. Prints JSON.
 
     python benchmarks/intsim_vs_oracle.py --models act resnet18 mobilenetv2 efficientnet_b2 yolov8n
+
+``--threads N`` runs both the float model (onnxruntime's intra-op threads) and the
+simulator (the BLAS under numpy, set before numpy loads) on N threads; by default each
+uses its library's default (all cores).
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import sys
 import tempfile
 import time
 from pathlib import Path
 
-import numpy as np
+
+def _threads_from_argv() -> int | None:
+    """--threads must reach the BLAS before numpy is imported."""
+    for i, arg in enumerate(sys.argv):
+        if arg == "--threads" and i + 1 < len(sys.argv):
+            return int(sys.argv[i + 1])
+        if arg.startswith("--threads="):
+            return int(arg.split("=", 1)[1])
+    return None
+
+
+if _threads_from_argv() is not None:
+    for var in ("OPENBLAS_NUM_THREADS", "OMP_NUM_THREADS", "MKL_NUM_THREADS"):
+        os.environ[var] = str(_threads_from_argv())
+
+import numpy as np  # noqa: E402
 
 
 def per_node(proto, result, x):
@@ -37,6 +57,7 @@ def main(argv=None) -> int:
     parser.add_argument("--dir", type=Path, default=Path(tempfile.gettempdir()) / "edgec-bench")
     parser.add_argument("--samples", type=int, default=4)
     parser.add_argument("--runs", type=int, default=2)
+    parser.add_argument("--threads", type=int, default=None, help="threads for both (default: the libraries')")
     args = parser.parse_args(argv)
     import onnx
 
@@ -62,7 +83,7 @@ def main(argv=None) -> int:
         got = sim.run(x)
         end_to_end = compare_to_oracle(got, expected, result.params)
         node_rate, node_worst = per_node(proto, result, x)
-        float_session = eir.ort_session(path)
+        float_session = eir.ort_session(path, threads=args.threads)
         float_session.run(None, x)
         t = time.perf_counter()
         for _ in range(args.runs):
@@ -81,7 +102,7 @@ def main(argv=None) -> int:
         report[name] = {"end_to_end_within_one_step": {k: v["within_one_step"] for k, v in end_to_end.items()},
                         "per_node_within_one_step": node_rate, "per_node_worst_node": node_worst,
                         "sqnr_vs_float_db": sqnr, "sim_seconds": sim_s, "float_ort_seconds": float_s,
-                        "sim_over_float": sim_s / float_s}
+                        "sim_over_float": sim_s / float_s, "threads": args.threads or "default"}
         print(json.dumps({name: report[name]}), file=sys.stderr, flush=True)
     print(json.dumps(report, indent=2))
     return 0

@@ -22,9 +22,10 @@ and with the estimate for the paper-size ACT (480x640, chunk 25, read from
 ``--paper-artifact``, an ``edgec compile --target x5`` of ``zoo:act``; ``--paper-latency``
 if none). Each row says which latency it used.
 
-The int16 model runs as the artifact's QDQ graph (``quantized.onnx``) in onnxruntime
-(``--x5-runner qdq``, the default, ~10x faster) or in the X5 integer simulator
-(``--x5-runner intsim``); ``deploy.py`` shows both give the same e1.
+The int16 model runs in the X5 integer simulator (``--x5-runner intsim``, the default:
+the compiled artifact's executable, BPU segments in emulated integer arithmetic) or as
+the artifact's QDQ graph (``quantized.onnx``) in onnxruntime (``--x5-runner qdq``,
+faster); ``deploy.py`` shows both give the same e1.
 
 Writes ``episodes.jsonl`` (one line per episode, appended as they finish, so a cut
 run keeps what it did; ``--resume`` skips those), ``results.json``, ``results.md``
@@ -265,7 +266,7 @@ def main(argv=None) -> int:
     ap.add_argument("--steps", type=int, default=300, help="control steps per episode")
     ap.add_argument("--m", type=float, default=0.01, help="ensemble weight exp(-m i)")
     ap.add_argument("--scenarios", nargs="*", default=None, help="run only these (name prefixes)")
-    ap.add_argument("--x5-runner", choices=("qdq", "intsim"), default="qdq")
+    ap.add_argument("--x5-runner", choices=("qdq", "intsim"), default="intsim")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--plot-dims", type=int, nargs="*", default=[7, 8, 9, 13],
                     help="action dims in the chunk plots (default: right arm waist, shoulder, elbow, gripper)")

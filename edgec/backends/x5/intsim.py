@@ -12,7 +12,8 @@ of a BPU segment as :mod:`edgec.passes.quantize` planned it (``QuantParams``):
   for any reduction shorter than 2^23 terms — the int32 bias (``<< shift``) added in the
   accumulator, an optional fused Relu, then requantization: multiply by
   ``s_in * s_w[c] / s_out`` (float64), round half to even, saturate to the type.
-  Conv is an im2col + BLAS float64 matrix product (depthwise: a sum of shifted products);
+  Conv is an im2col + BLAS float64 matrix product over bands of output rows (depthwise:
+  a sum of shifted products);
 * ``passthrough`` nodes move integers unchanged (their scale is the input's); they run
   on the integer values (exact in float32 up to 2^24);
 * ``float`` nodes (Softmax, LayerNormalization, Sigmoid, Div, average pooling, ...) are
@@ -107,6 +108,23 @@ def conv2d_int(x: np.ndarray, w: np.ndarray, *, strides: Sequence[int] = (1, 1),
                 cols[:, :, i, j] = window(xs, i, j)
         return cols.reshape(n, xs.shape[1] * kh * kw, oh * ow)
 
+    if group == 1 and not (kh == kw == 1 and sh == sw == 1):
+        # im2col a band of output rows at a time (~512 output positions): the column
+        # matrix stays in cache instead of one copy of the input per kernel tap in memory
+        rows = max(1, -(-512 // ow))
+        wm = w.reshape(m, -1)
+        out = np.empty((n, m, oh, ow))
+        cols = np.empty((n, c, kh, kw, min(rows, oh), ow))
+        for r0 in range(0, oh, rows):
+            r1 = min(oh, r0 + rows)
+            band = cols[..., : r1 - r0, :]
+            for i in range(kh):
+                for j in range(kw):
+                    top = r0 * sh + i * dh
+                    band[:, :, i, j] = x[:, :, top: top + sh * (r1 - r0 - 1) + 1: sh,
+                                         j * dw: j * dw + sw * (ow - 1) + 1: sw]
+            out[:, :, r0:r1] = np.matmul(wm, band.reshape(n, c * kh * kw, -1)).reshape(n, m, r1 - r0, ow)
+        return out
     if group == 1:
         out = np.matmul(w.reshape(m, -1), im2col(x))
         return out.reshape(n, m, oh, ow)

@@ -49,6 +49,7 @@ __all__ = [
     "infer_shapes",
     "load_model",
     "model_to_bytes",
+    "model_to_proto",
     "ort_session",
     "random_inputs",
     "run_model",
@@ -584,6 +585,13 @@ def model_to_bytes(model: ir.Model) -> bytes:
 
     Raises ``ModelLoadError`` when the model is too large for one protobuf (2 GiB).
     """
+    return model_to_proto(model).SerializeToString()
+
+
+def model_to_proto(model: ir.Model) -> onnx.ModelProto:
+    """The model as a ModelProto with every tensor inline (external data read in), without
+    a round trip through bytes. Raises ``ModelLoadError`` past 2 GiB, like :func:`model_to_bytes`.
+    """
     total = sum(
         t.nbytes
         for t in _ir_tensors(model)
@@ -596,8 +604,7 @@ def model_to_bytes(model: ir.Model) -> bytes:
             "save it with external data (save_model) instead"
         )
     with _external_tensors_inlined(model):
-        proto = ir.serde.serialize_model(model)
-    return proto.SerializeToString()
+        return ir.serde.serialize_model(model)
 
 
 def save_model(

@@ -495,13 +495,10 @@ def _observer_model(source: Any, tensors: Sequence[str], histograms: bool) -> tu
 
     from edgec import ir as eir
 
-    if isinstance(source, onnx.ModelProto):
-        proto = onnx.ModelProto()
-        proto.CopyFrom(source)
-    else:
-        proto = onnx.load_from_string(eir.model_to_bytes(source))
+    proto = source if isinstance(source, onnx.ModelProto) else eir.model_to_proto(source)
     graph = proto.graph
     existing = {o.name for o in graph.output}
+    nodes_before, outputs_before = len(graph.node), len(graph.output)
     outputs = []
     for index, name in enumerate(tensors):
         if histograms:
@@ -517,7 +514,11 @@ def _observer_model(source: Any, tensors: Sequence[str], histograms: bool) -> tu
             graph.node.append(helper.make_node(op, [name], [out], name=out, keepdims=0))
             graph.output.append(helper.make_empty_tensor_value_info(out))
             outputs.append(out)
-    return proto.SerializeToString(), outputs
+    try:
+        return proto.SerializeToString(), outputs
+    finally:  # the caller's model, as it was (no copy of its weights made)
+        del graph.node[nodes_before:]
+        del graph.output[outputs_before:]
 
 
 class _Runner:

@@ -298,23 +298,29 @@ def _value_types(proto: onnx.ModelProto) -> dict[str, int]:
     return types
 
 
+_SKELETON_KEEP_ELEMENTS = 4096  # initializers up to this size keep their data (shape operands)
+
+
 def _skeleton(proto: onnx.ModelProto) -> onnx.ModelProto:
-    """The model with initializer data dropped (shape inference needs only their types/dims)."""
+    """The model for shape inference: small initializers (shapes, axes, scalars) kept, the
+    data of large ones (weights) dropped, each declared as an input of its type and dims."""
     skeleton = onnx.ModelProto()
-    skeleton.CopyFrom(proto) if proto.ByteSize() < 2**26 else _copy_without_data(proto, skeleton)
+    for field in ("ir_version", "producer_name", "domain", "model_version"):
+        setattr(skeleton, field, getattr(proto, field))
+    skeleton.opset_import.extend(proto.opset_import)
+    skeleton.functions.extend(proto.functions)
+    graph, out = proto.graph, skeleton.graph
+    out.name = graph.name
+    out.node.extend(graph.node)
+    out.input.extend(graph.input)
+    out.output.extend(graph.output)
+    out.value_info.extend(graph.value_info)
+    for t in graph.initializer:  # the data of large ones is never copied
+        if math.prod(t.dims) <= _SKELETON_KEEP_ELEMENTS:
+            out.initializer.append(t)
+        else:
+            out.input.append(helper.make_tensor_value_info(t.name, t.data_type, list(t.dims)))
     return skeleton
-
-
-def _copy_without_data(proto: onnx.ModelProto, out: onnx.ModelProto) -> None:
-    graph = proto.graph
-    saved = list(graph.initializer)
-    del graph.initializer[:]
-    try:
-        out.CopyFrom(proto)
-    finally:
-        graph.initializer.extend(saved)
-    for t in saved:
-        out.graph.input.append(helper.make_tensor_value_info(t.name, t.data_type, list(t.dims)))
 
 
 def _weight_axis(node: onnx.NodeProto, g: _Graph, index: int) -> int | None:
@@ -927,7 +933,7 @@ def quantize_model(
     _name_nodes(model)
     if units is None:
         units = units_of(model)
-    proto = onnx.load_from_string(eir.model_to_bytes(model))
+    proto = eir.model_to_proto(model)
     overrides = _parse_overrides(opts.dtype_override)
     g = _Graph.of(proto)
     nodes, tensors, observed = plan_quantization(g, units, opts.dtype, overrides)

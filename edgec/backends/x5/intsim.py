@@ -483,7 +483,7 @@ class IntegerSimulator:
         if isinstance(model, onnx.ModelProto):
             proto = model
         else:
-            proto = onnx.load_from_string(eir.model_to_bytes(model))
+            proto = eir.model_to_proto(model)
         inits = {t.name for t in proto.graph.initializer}
         inputs = [i.name for i in proto.graph.input if i.name not in inits]
         outputs = [o.name for o in proto.graph.output]

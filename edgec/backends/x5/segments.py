@@ -116,7 +116,7 @@ class SegmentedProgram:
     def __init__(self, model: ir.Model, partition: Any) -> None:
         from edgec import ir as eir
 
-        proto = onnx.load_from_string(eir.model_to_bytes(model))
+        proto = eir.model_to_proto(model)
         values = _typed_values(model, proto)
         graph_inputs = [v.name for v in model.graph.inputs if not v.is_initializer()]
         graph_outputs = [v.name for v in model.graph.outputs]
@@ -219,7 +219,7 @@ class SegmentedProgram:
             if directory.resolve() not in path.parents:
                 raise BackendError(f"{directory}: segment file {file!r} lies outside the artifact")
             model = eir.load_model(path)
-            proto = onnx.load_from_string(eir.model_to_bytes(model))
+            proto = eir.model_to_proto(model)
             segments.append(SegmentModel(
                 index, unit, proto,
                 [i.name for i in proto.graph.input if i.name not in {t.name for t in proto.graph.initializer}],

@@ -51,12 +51,40 @@ def per_node(proto, result, x):
     return within / max(total, 1), worst
 
 
+def depth_profile(proto, result, x, points: int = 10):
+    """End to end (the simulator on its own values, the oracle on its own): the share of
+    elements within one step at each quantized tensor, in graph order, sampled at
+    ``points`` depths. Shows how per-layer float32 rounding differences compound."""
+    from edgec.backends.x5.intsim import _Q, _SegmentProgram
+    from edgec.passes.quantize import build_qdq, oracle_session
+
+    qdq, dq = build_qdq(proto, result.params, extra_outputs=True)
+    oracle = oracle_session(qdq)
+    names = [o.name for o in oracle.get_outputs()]
+    values = dict(zip(names, oracle.run(names, dict(x))))
+    program = _SegmentProgram(proto, result.params)
+    env = dict(x)
+    rates = []
+    for step in program.steps:
+        step.run(env)
+        for name in step.node.output:
+            v = env.get(name)
+            if isinstance(v, _Q) and name in dq and dq[name] in values:
+                ref = np.rint(values[dq[name]].astype(np.float64) / v.scale)
+                rates.append((name, float(np.mean(np.abs(v.q - ref) <= 1.0 + 1e-6))))
+    picks = sorted({round(i * (len(rates) - 1) / max(points - 1, 1)) for i in range(points)})
+    return [{"index": i, "tensor": rates[i][0], "within_one_step": rates[i][1]} for i in picks]
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     parser.add_argument("--models", nargs="+", default=["act", "resnet18", "mobilenetv2", "efficientnet_b2", "yolov8n"])
     parser.add_argument("--dir", type=Path, default=Path(tempfile.gettempdir()) / "edgec-bench")
     parser.add_argument("--samples", type=int, default=4)
     parser.add_argument("--runs", type=int, default=2)
+    parser.add_argument("--depth-profile", action="store_true",
+                        help="also the end-to-end agreement at --depth-points depths along the graph")
+    parser.add_argument("--depth-points", type=int, default=10)
     parser.add_argument("--threads", type=int, default=None, help="threads for both (default: the libraries')")
     args = parser.parse_args(argv)
     import onnx
@@ -93,6 +121,8 @@ def main(argv=None) -> int:
         for _ in range(args.runs):
             sim.run(x)
         sim_s = (time.perf_counter() - t) / args.runs
+        if args.depth_profile:
+            report.setdefault("depth_profile", {})[name] = depth_profile(proto, result, x, args.depth_points)
         reference = eir.run_model(float_session, x)
         sqnr = {}
         for label, out in (("sim", got), ("oracle", expected)):
@@ -104,6 +134,8 @@ def main(argv=None) -> int:
                         "sqnr_vs_float_db": sqnr, "sim_seconds": sim_s, "float_ort_seconds": float_s,
                         "sim_over_float": sim_s / float_s, "threads": args.threads or "default"}
         print(json.dumps({name: report[name]}), file=sys.stderr, flush=True)
+        if args.depth_profile:
+            print(json.dumps({name: report["depth_profile"][name]}), file=sys.stderr, flush=True)
     print(json.dumps(report, indent=2))
     return 0
 

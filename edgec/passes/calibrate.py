@@ -487,38 +487,67 @@ class CalibrationStats:
         return self.histograms[tensor].threshold(method, qmax, percentile)
 
 
-def _observer_model(source: Any, tensors: Sequence[str], histograms: bool) -> tuple[bytes, list[str]]:
-    """A copy of the model whose outputs are each tensor's ReduceMax and ReduceMin (two
-    outputs per tensor), or with ``histograms`` the tensor itself (one)."""
+#: Initializers above this many bytes reach onnxruntime from memory, not serialized.
+_IN_MEMORY_BYTES = 16384
+
+
+def _observer_model(source: Any, tensors: Sequence[str], histograms: bool) -> tuple[bytes, list[str], dict[str, np.ndarray]]:
+    """The model with each tensor's ReduceMax and ReduceMin as outputs (two per tensor), or
+    with ``histograms`` the tensor itself (one).
+
+    Returns the serialized graph, its output names and its large initializers as arrays:
+    in the graph those are references to external data, which the session takes from
+    memory (``add_external_initializers``), so the weights are neither copied into the
+    serialized model nor parsed back out of it. The caller's model is not modified."""
     import onnx
     from onnx import helper
 
     from edgec import ir as eir
 
     proto = source if isinstance(source, onnx.ModelProto) else eir.model_to_proto(source)
-    graph = proto.graph
-    existing = {o.name for o in graph.output}
-    nodes_before, outputs_before = len(graph.node), len(graph.output)
+    model = onnx.ModelProto()
+    for name in ("ir_version", "producer_name", "producer_version", "domain", "model_version"):
+        setattr(model, name, getattr(proto, name))
+    model.opset_import.extend(proto.opset_import)
+    model.functions.extend(proto.functions)
+    graph, out = proto.graph, model.graph
+    out.name = graph.name
+    out.node.extend(graph.node)
+    out.input.extend(graph.input)
+    out.output.extend(graph.output)
+    out.value_info.extend(graph.value_info)
+    in_memory: dict[str, np.ndarray] = {}
+    for t in graph.initializer:
+        if t.data_location == onnx.TensorProto.EXTERNAL or len(t.raw_data) <= _IN_MEMORY_BYTES:
+            out.initializer.append(t)
+            continue
+        dtype = helper.tensor_dtype_to_np_dtype(t.data_type)
+        in_memory[t.name] = np.frombuffer(t.raw_data, dtype=dtype).reshape(tuple(t.dims))
+        ref = out.initializer.add()
+        ref.name, ref.data_type = t.name, t.data_type
+        ref.dims.extend(t.dims)
+        ref.data_location = onnx.TensorProto.EXTERNAL
+        for key, value in (("location", "edgec-in-memory"), ("offset", "0"),
+                           ("length", str(in_memory[t.name].nbytes))):
+            entry = ref.external_data.add()
+            entry.key, entry.value = key, value
+    existing = {o.name for o in out.output}
     outputs = []
     for index, name in enumerate(tensors):
         if histograms:
             if name not in existing:
-                graph.output.append(helper.make_empty_tensor_value_info(name))
+                out.output.append(helper.make_empty_tensor_value_info(name))
                 existing.add(name)
             outputs.append(name)
             continue
         # max and min rather than max(abs): two reads of the tensor, no |t| copy written;
         # no axes: reduce over everything (the same in every opset)
         for op in ("ReduceMax", "ReduceMin"):
-            out = f"__edgec_{op.lower()}_{index}"
-            graph.node.append(helper.make_node(op, [name], [out], name=out, keepdims=0))
-            graph.output.append(helper.make_empty_tensor_value_info(out))
-            outputs.append(out)
-    try:
-        return proto.SerializeToString(), outputs
-    finally:  # the caller's model, as it was (no copy of its weights made)
-        del graph.node[nodes_before:]
-        del graph.output[outputs_before:]
+            name_out = f"__edgec_{op.lower()}_{index}"
+            out.node.append(helper.make_node(op, [name], [name_out], name=name_out, keepdims=0))
+            out.output.append(helper.make_empty_tensor_value_info(name_out))
+            outputs.append(name_out)
+    return model.SerializeToString(), outputs, in_memory
 
 
 class _Runner:
@@ -608,9 +637,12 @@ def calibrate(
     output_names: list[str] = []
     workers = 1
     if inner:
-        data, output_names = _observer_model(proto if proto is not None else model, inner, histograms)
+        data, output_names, weights = _observer_model(proto if proto is not None else model, inner, histograms)
         options = ort.SessionOptions()
         options.log_severity_level = 3
+        if weights:  # views of the model's own bytes; kept alive with the session
+            values = [ort.OrtValue.ortvalue_from_numpy(w) for w in weights.values()]
+            options.add_external_initializers(list(weights), values)
         # Samples are independent: ``workers`` single-threaded runs in flight use the cores
         # better than one run split across them; an explicit ``threads`` keeps one run.
         if threads is not None:

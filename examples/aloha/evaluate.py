@@ -11,9 +11,12 @@ Scenarios (every one at the demonstrations' rate, 50 Hz: a control step is t3 + 
 - ``PC``: the float ONNX in onnxruntime, ACT's temporal ensemble (a prediction every
   step, the loop waits for it), the PC profile of the paper's Table IV
   (t1 0.013 s observation, t2 0.012 s prediction);
-- ``X5 baseline``: the int16 artifact, ``Synchronous`` (a prediction every step, the
-  arm holding its last command while it runs), t1 0.017 s (Table IV) and t2 the X5
-  simulator's latency estimate;
+- ``X5 baseline``: the int16 artifact, ``Synchronous`` (a prediction every step, its
+  first action executed, the arm holding its last command while it runs), t1 0.017 s
+  (Table IV) and t2 the X5 simulator's latency estimate;
+- ``X5 ensemble``: the same model and latency under the PC's scheduler, ACT's temporal
+  ensemble (blocking: the loop waits t1 + t2 for every prediction), i.e. the PC's
+  deployment moved to the board as it is;
 - ``X5 TEDA``: the same model and latency under TEDA (predictions run while the arm
   moves; the D stale actions of each chunk are dropped).
 
@@ -80,6 +83,24 @@ def artifact_latency(path) -> float | None:
     return None if ms is None else float(ms) / 1e3
 
 
+def chunk_size(artifact) -> int:
+    """Actions per prediction of the artifact's model (``actions`` [1, k, dim])."""
+    import onnx
+
+    model = onnx.load(str(Path(artifact) / "model.onnx"), load_external_data=False)
+    return int(model.graph.output[0].type.tensor_type.shape.dim[1].dim_value)
+
+
+def read_render(data: str | None, task: str) -> dict:
+    """The demonstrations' render settings (the policy must see what it was trained on)."""
+    from edgec.sim.dataset import read_meta
+
+    path = Path(data or f"examples/aloha/data/{task}")
+    if (path / "meta.json").is_file():
+        return read_meta(path)["render"]
+    return {"height": 240, "width": 320, "shadowsize": 1024, "offsamples": 0}
+
+
 def scenarios(trained_s: float, paper_s: float | None, paper_source: str,
               only: list[str] | None = None) -> list[Scenario]:
     out = [Scenario("PC", "PC", "ensemble", PC_T1, PC_T2, "Table IV (PC)")]
@@ -88,10 +109,20 @@ def scenarios(trained_s: float, paper_s: float | None, paper_source: str,
         lat.append(("paper", paper_s, paper_source))
     for tag, t2, source in lat:
         out.append(Scenario(f"X5 baseline @{tag}", "X5", "synchronous", X5_T1, t2, source))
+        out.append(Scenario(f"X5 ensemble @{tag}", "X5", "ensemble", X5_T1, t2, source))
         out.append(Scenario(f"X5 TEDA @{tag}", "X5", "teda", X5_T1, t2, source))
     if only:
-        out = [s for s in out if any(s.name.startswith(o) or s.name == o for o in only)]
+        out = [s for s in out + DIAGNOSTICS if any(s.name.startswith(o) or s.name == o for o in only)]
     return out
+
+
+#: Not part of the comparison; run by name (``--scenarios "float sync"``) to tell what a
+#: scheduler does to the policy without any latency: the float model, t1 = t2 = 0.
+DIAGNOSTICS = [
+    Scenario("float sync, no latency", "PC", "synchronous", 0.0, 0.0, "none (diagnostic)"),
+    Scenario("float chunk, no latency", "PC", "chunk", 0.0, 0.0, "none (diagnostic)"),
+    Scenario("float ensemble, no latency", "PC", "ensemble", 0.0, 0.0, "none (diagnostic)"),
+]
 
 
 # ----------------------------------------------------------------------------- worker
@@ -159,6 +190,7 @@ def run_episode(scn: Scenario, seed: int, cfg: dict, plot: str | None = None) ->
     robot.reset(seed)
     scheduler = {"ensemble": lambda: TemporalEnsemble(m=cfg["m"]),
                  "synchronous": lambda: Synchronous(),
+                 "chunk": lambda: Synchronous(actions_per_inference=cfg["chunk"]),
                  "teda": lambda: TEDA(m=cfg["m"])}[scn.scheduler]()
     clock = VirtualClock(predict_s=scn.t2, observe_s=scn.t1, communicate_s=T3_S, execute_s=T4_S,
                          on_advance=robot.advance)
@@ -209,7 +241,9 @@ def summarize(episodes: list[dict], scns: list[Scenario], task: str) -> list[dic
             "time_per_step_s": float(np.mean([e["time_per_step_s"] for e in eps])),
             "predictions_per_episode": float(np.mean([e["predictions"] for e in eps])),
             "dropped_per_episode": float(np.mean([e["dropped_actions"] for e in eps])),
+            "delay_steps_mean": float(np.mean([e["delay_steps"]["mean"] for e in eps])),
             "wall_s_per_episode": float(np.mean([e["wall_s"] for e in eps])),
+            "max_reward_counts": [sum(int(e["max_reward"]) == lvl for e in eps) for lvl in range(5)],
         })
     return rows
 
@@ -226,6 +260,14 @@ def markdown(rows: list[dict], task: str) -> str:
         cells += [f"{v:.0f}" for v in r["success_pct"].values()]
         cells += [ct, cs, f"{r['mean_abs_jerk']:.2e}", f"{r['time_per_step_s']:.3f}"]
         lines.append("| " + " | ".join(cells) + " |")
+    lines += ["", "| scenario | t1 + t2 (s) | predictions / episode | dropped actions / episode | "
+              "D (steps, mean) | wall s / episode |", "|---|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['scenario']} | {r['t1_s'] + r['t2_s']:.4f} | {r['predictions_per_episode']:.0f} | "
+                     f"{r['dropped_per_episode']:.0f} | {r['delay_steps_mean']:.1f} | {r['wall_s_per_episode']:.1f} |")
+    lines += ["", "| scenario | max reward 0 | 1 | 2 | 3 | 4 |", "|---|---:|---:|---:|---:|---:|"]
+    for r in rows:
+        lines.append(f"| {r['scenario']} | " + " | ".join(str(c) for c in r["max_reward_counts"]) + " |")
     return "\n".join(lines) + "\n"
 
 
@@ -265,7 +307,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1000, help="first seed (demonstrations: 0-49)")
     ap.add_argument("--steps", type=int, default=300, help="control steps per episode")
     ap.add_argument("--m", type=float, default=0.01, help="ensemble weight exp(-m i)")
-    ap.add_argument("--scenarios", nargs="*", default=None, help="run only these (name prefixes)")
+    ap.add_argument("--scenarios", nargs="*", default=None,
+                    help="run only these (name prefixes; also the diagnostics, DIAGNOSTICS)")
     ap.add_argument("--x5-runner", choices=("qdq", "intsim"), default="intsim")
     ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--plot-dims", type=int, nargs="*", default=[7, 8, 9, 13],
@@ -276,8 +319,6 @@ def main(argv=None) -> int:
     ap.add_argument("--out", required=True)
     ap.add_argument("--resume", action="store_true")
     args = ap.parse_args(argv)
-
-    from edgec.sim.dataset import read_meta
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
@@ -291,13 +332,10 @@ def main(argv=None) -> int:
     if paper_s is None and args.paper_latency is not None:
         paper_s, paper_source = args.paper_latency, "given (--paper-latency)"
     scns = scenarios(trained_s, paper_s, paper_source, args.scenarios)
-    # the demonstrations' render settings (the policy must see what it was trained on)
-    data = Path(args.data or f"examples/aloha/data/{args.task}")
-    render = {"height": 240, "width": 320, "shadowsize": 1024, "offsamples": 0}
-    if (data / "meta.json").is_file():
-        render = read_meta(data)["render"]
+    render = read_render(args.data, args.task)
     cfg = {"task": args.task, "artifact": str(args.artifact), "x5_runner": args.x5_runner,
-           "steps": args.steps, "m": args.m, "render": render, "plot_dims": args.plot_dims}
+           "steps": args.steps, "m": args.m, "render": render, "plot_dims": args.plot_dims,
+           "chunk": chunk_size(args.artifact)}
     seeds = list(range(args.seed, args.seed + args.episodes))
     ep_path = out / "episodes.jsonl"
     done: list[dict] = []

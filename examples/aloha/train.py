@@ -84,6 +84,27 @@ def make_config(args, render_hw) -> ACTConfig:
     )
 
 
+def init_from_weights(policy: AlohaACT, path: str, cfg: ACTConfig) -> tuple[int, float]:
+    """Load inference weights (``policy.pt``: no CVAE encoder) into ``policy``; returns the
+    step and training seconds they were saved at, so the count goes on."""
+    ckpt = torch.load(Path(path), map_location="cpu", weights_only=False)
+    ours = {**dataclasses.asdict(cfg), "use_vae": False}  # saved weights say use_vae False
+    if ckpt["config"] != ours:
+        diff = {k: (v, ckpt["config"].get(k)) for k, v in ours.items() if ckpt["config"].get(k) != v}
+        raise SystemExit(f"{path}: its config differs from these arguments (ours, its): {diff}")
+    state = {k: v.float() if v.is_floating_point() else v for k, v in ckpt["state_dict"].items()}
+    missing, unexpected = policy.load_state_dict(state, strict=False)
+    if unexpected or any(not k.startswith("act.vae_encoder") for k in missing):
+        raise SystemExit(f"{path}: weights do not fit (missing {missing[:5]}, unexpected {unexpected[:5]})")
+    # a new CVAE encoder whose posterior is the prior N(0, I) (mu = logvar = 0), the
+    # latent the decoder was trained to ignore (KL ~0): training resumes where it stopped
+    head = policy.act.vae_encoder_latent_output_proj
+    torch.nn.init.zeros_(head.weight)
+    torch.nn.init.zeros_(head.bias)
+    extra = ckpt.get("extra", {})
+    return int(extra.get("step", 0)), float(extra.get("train_seconds", 0.0))
+
+
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--data", required=True)
@@ -113,6 +134,9 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=0)
     ap.add_argument("--threads", type=int, default=None)
     ap.add_argument("--weights", default=None, help="also copy policy.pt here at each save")
+    ap.add_argument("--init", default=None, metavar="POLICY_PT",
+                    help="start from these inference weights (no checkpoint.pt in --out): the step "
+                         "count goes on; the CVAE encoder and the optimizer start anew")
     args = ap.parse_args(argv)
 
     if args.threads:
@@ -147,6 +171,9 @@ def main(argv=None) -> int:
         opt.load_state_dict(ckpt["optimizer"])
         step, trained_s = ckpt["step"], ckpt.get("trained_s", 0.0)
         print(f"resumed at step {step}", flush=True)
+    elif args.init:
+        step, trained_s = init_from_weights(policy, args.init, cfg)
+        print(f"initialised from {args.init} (step {step}; CVAE encoder and optimizer new)", flush=True)
     sampler = Sampler(train, cfg.chunk_size, camera, args.seed + step)
     extra_base = {
         "task": meta["task"], "data": str(args.data), "camera": camera,

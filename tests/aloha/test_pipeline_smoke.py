@@ -28,6 +28,7 @@ sys.path.insert(0, str(EXAMPLES))
 import deploy
 import evaluate
 import train
+import tune_ensemble
 
 RENDER = RenderConfig(height=64, width=96)
 STEPS = 24
@@ -58,6 +59,15 @@ def test_pipeline_smoke(tmp_path):
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2, 3] and all(np.isfinite(r["loss"]) for r in log)
     assert weights.is_file()
+    # training goes on from inference weights: the step count continues
+    more = tmp_path / "more"
+    assert train.main([
+        "--data", str(data), "--out", str(more), "--steps", "4", "--batch", "2", "--chunk", "16",
+        "--hidden", "32", "--heads", "2", "--enc-layers", "1", "--dec-layers", "1",
+        "--vae-layers", "1", "--ff", "64", "--holdout", "1", "--include-failed", "--backbone", "resnet18",
+        "--log-every", "1", "--init", str(weights), "--threads", "2",
+    ]) == 0
+    assert [json.loads(line)["step"] for line in (more / "log.jsonl").read_text().splitlines()] == [4]
 
     out = tmp_path / "deploy"
     assert deploy.main(["--weights", str(weights), "--data", str(data), "--out", str(out),
@@ -73,12 +83,15 @@ def test_pipeline_smoke(tmp_path):
                           "--out", str(res_dir)]) == 0
     res = json.loads((res_dir / "results.json").read_text())
     names = [r["scenario"] for r in res["rows"]]
-    assert names == ["PC", "X5 baseline @est", "X5 TEDA @est", "X5 baseline @paper", "X5 TEDA @paper"]
+    assert names == ["PC", "X5 baseline @est", "X5 ensemble @est", "X5 TEDA @est",
+                     "X5 baseline @paper", "X5 ensemble @paper", "X5 TEDA @paper"]
     rows = {r["scenario"]: r for r in res["rows"]}
     assert all(r["episodes"] == 1 and r["seeds"] == [1000] for r in rows.values())
     # a prediction every step for the blocking schedulers, fewer for TEDA
     assert rows["PC"]["predictions_per_episode"] == 20
     assert rows["X5 baseline @paper"]["predictions_per_episode"] == 20
+    assert rows["X5 ensemble @paper"]["predictions_per_episode"] == 20
+    assert abs(rows["X5 ensemble @paper"]["time_per_step_s"] - (0.017 + 0.088 + 0.02)) < 1e-6
     assert rows["X5 TEDA @paper"]["predictions_per_episode"] < 10
     assert rows["X5 TEDA @paper"]["dropped_per_episode"] > 0
     # lockstep: a blocking step lasts t1 + t2 + t3 + t4 of virtual (and physics) time
@@ -91,3 +104,11 @@ def test_pipeline_smoke(tmp_path):
     assert base["frames"] == 20  # one frame per prediction, no more
     assert (res_dir / "success.png").is_file() and (res_dir / "results.md").is_file()
     assert (res_dir / "chunks_X5_TEDA_paper.png").is_file()
+
+    tuned = tmp_path / "ensemble_m"
+    assert tune_ensemble.main(["--task", "transfer_cube", "--artifact", str(out / "x5"), "--data", str(data),
+                               "--m", "0.01", "0.1", "--episodes", "1", "--steps", "10",
+                               "--out", str(tuned)]) == 0
+    tune = json.loads((tuned / "results.json").read_text())
+    assert [r["m"] for r in tune["rows"]] == [0.01, 0.1] and tune["seeds"] == [2000]
+    assert tune["chosen_m"] in (0.01, 0.1) and all(r["episodes"] == 1 for r in tune["rows"])

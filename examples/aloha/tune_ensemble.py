@@ -1,0 +1,87 @@
+"""Choose the temporal ensemble's weight ``m`` on validation seeds, before evaluating.
+
+    python examples/aloha/tune_ensemble.py --task transfer_cube \
+        --artifact out/aloha/transfer_cube/x5 --m 0.01 0.03 0.1 0.3 \
+        --out examples/aloha/results/transfer_cube/ensemble_m
+
+ACT averages the chunks that cover a step with weights ``exp(-m * i)``, ``i = 0`` the
+oldest: ``m`` sets how fast new observations take over from older plans (ACT uses 0.01
+with chunks of 100). It is a property of the policy, so it is chosen once per policy, on
+the ``PC`` scenario of ``evaluate.py`` (float model, ensemble, the PC latency profile),
+on seeds that neither the demonstrations (0-49) nor the evaluation (1000-1024) use
+(default 2000-2007). ``evaluate.py --m`` then applies the chosen value to every scenario
+that ensembles (PC and TEDA); the X5 baseline executes one action per prediction and
+has no ``m``.
+
+Writes ``OUT/episodes.jsonl`` and ``OUT/results.json`` (success per ``m``, the chosen
+one: most successes, then the highest mean max reward, then the smallest ``m``) and
+prints a table.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import multiprocessing as mp
+import time
+from pathlib import Path
+
+import numpy as np
+
+from evaluate import PC_T1, PC_T2, Scenario, _job, read_render
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--task", default="transfer_cube")
+    ap.add_argument("--artifact", required=True, help="x5 artifact of the trained policy (its model.onnx runs)")
+    ap.add_argument("--m", type=float, nargs="+", default=[0.01, 0.03, 0.1, 0.3])
+    ap.add_argument("--seed", type=int, default=2000, help="first validation seed")
+    ap.add_argument("--episodes", type=int, default=8)
+    ap.add_argument("--steps", type=int, default=400)
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--data", default=None, help="the demonstrations (render settings)")
+    ap.add_argument("--out", required=True)
+    args = ap.parse_args(argv)
+
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    scn = Scenario("PC", "PC", "ensemble", PC_T1, PC_T2, "Table IV (PC)")
+    base = {"task": args.task, "artifact": str(args.artifact), "x5_runner": "qdq", "steps": args.steps,
+            "render": read_render(args.data, args.task), "plot_dims": []}
+    seeds = list(range(args.seed, args.seed + args.episodes))
+    jobs = [(scn.to_dict(), seed, {**base, "m": m}, None) for m in args.m for seed in seeds]
+    print(f"{len(jobs)} episodes ({len(args.m)} values of m x {len(seeds)} seeds)", flush=True)
+    t0 = time.perf_counter()
+    results = []
+    with open(out / "episodes.jsonl", "w") as log:
+        ctx = mp.get_context("spawn")
+        with ctx.Pool(max(args.workers, 1)) as pool:
+            for job, res in zip(jobs, pool.imap(_job, jobs)):
+                res["m"] = job[2]["m"]
+                results.append(res)
+                log.write(json.dumps(res) + "\n")
+                log.flush()
+                print(f"[{time.perf_counter() - t0:6.1f} s] m {res['m']:<6g} seed {res['seed']}: "
+                      f"max reward {res['max_reward']:.0f}", flush=True)
+    rows = []
+    for m in args.m:
+        eps = [r for r in results if r["m"] == m]
+        rows.append({"m": m, "episodes": len(eps), "successes": sum(r["success"] for r in eps),
+                     "mean_max_reward": float(np.mean([r["max_reward"] for r in eps])),
+                     "max_rewards": [r["max_reward"] for r in eps]})
+    best = max(rows, key=lambda r: (r["successes"], r["mean_max_reward"], -r["m"]))
+    summary = {"task": args.task, "artifact": str(args.artifact), "scenario": scn.to_dict(),
+               "seeds": seeds, "steps": args.steps, "rows": rows, "chosen_m": best["m"],
+               "wall_s": time.perf_counter() - t0}
+    (out / "results.json").write_text(json.dumps(summary, indent=1) + "\n")
+    print("| m | success | mean max reward | max reward per seed |\n|---|---|---|---|")
+    for r in rows:
+        print(f"| {r['m']:g} | {r['successes']}/{r['episodes']} | {r['mean_max_reward']:.2f} | "
+              f"{' '.join(f'{v:.0f}' for v in r['max_rewards'])} |")
+    print(f"chosen m = {best['m']:g}")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())

@@ -70,6 +70,7 @@ class Scenario:
     t1: float
     t2: float
     latency_source: str
+    m: float | None = None  # the ensemble's weight exp(-m i); None: --m (schedulers that ensemble)
 
     def to_dict(self) -> dict:
         return self.__dict__.copy()
@@ -114,6 +115,20 @@ def scenarios(trained_s: float, paper_s: float | None, paper_source: str,
     if only:
         out = [s for s in out + DIAGNOSTICS if any(s.name.startswith(o) or s.name == o for o in only)]
     return out
+
+
+def with_m(scns: list[Scenario], m: float, overrides: list[str]) -> list[Scenario]:
+    """Each ensembling scenario with its m: ``m``, or ``NAME=M`` from ``overrides``."""
+    import dataclasses
+
+    chosen: dict[str, float] = {}
+    for item in overrides:
+        name, sep, value = item.rpartition("=")
+        if not sep or name not in {s.name for s in scns}:
+            raise SystemExit(f"--m-for {item!r}: expected SCENARIO=M, SCENARIO one of {[s.name for s in scns]}")
+        chosen[name] = float(value)
+    return [dataclasses.replace(s, m=chosen.get(s.name, m)) if s.scheduler in ("ensemble", "teda") else s
+            for s in scns]
 
 
 #: Not part of the comparison; run by name (``--scenarios "float sync"``) to tell what a
@@ -188,10 +203,11 @@ def run_episode(scn: Scenario, seed: int, cfg: dict, plot: str | None = None) ->
     t0 = time.perf_counter()
     robot = _robot(cfg["task"], cfg["render"])
     robot.reset(seed)
-    scheduler = {"ensemble": lambda: TemporalEnsemble(m=cfg["m"]),
+    m = scn.m if scn.m is not None else cfg["m"]
+    scheduler = {"ensemble": lambda: TemporalEnsemble(m=m),
                  "synchronous": lambda: Synchronous(),
                  "chunk": lambda: Synchronous(actions_per_inference=cfg["chunk"]),
-                 "teda": lambda: TEDA(m=cfg["m"])}[scn.scheduler]()
+                 "teda": lambda: TEDA(m=m)}[scn.scheduler]()
     clock = VirtualClock(predict_s=scn.t2, observe_s=scn.t1, communicate_s=T3_S, execute_s=T4_S,
                          on_advance=robot.advance)
     loop = ControlLoop(_policy(scn, cfg), scheduler, clock, robot,
@@ -232,7 +248,7 @@ def summarize(episodes: list[dict], scns: list[Scenario], task: str) -> list[dic
         done = [e for e in eps if e["success"]]
         rows.append({
             "scenario": scn.name, "platform": scn.platform, "scheduler": scn.scheduler,
-            "t1_s": scn.t1, "t2_s": scn.t2, "latency_source": scn.latency_source,
+            "t1_s": scn.t1, "t2_s": scn.t2, "latency_source": scn.latency_source, "m": scn.m,
             "episodes": n, "seeds": sorted(e["seed"] for e in eps),
             "success_pct": dict(zip(REWARD_NAMES[task], success)),
             "completion_time_s": float(np.mean([e["reached"]["4"]["time_s"] for e in done])) if done else None,
@@ -250,13 +266,14 @@ def summarize(episodes: list[dict], scns: list[Scenario], task: str) -> list[dic
 
 def markdown(rows: list[dict], task: str) -> str:
     names = REWARD_NAMES[task]
-    head = ["scenario", "t2 (s)", "latency from", "n"] + [f"{i + 1}: {n}" for i, n in enumerate(names)] + [
+    head = ["scenario", "t2 (s)", "latency from", "m", "n"] + [f"{i + 1}: {n}" for i, n in enumerate(names)] + [
         "completion (s)", "completion (steps)", "mean abs jerk", "time/step (s)"]
     lines = ["| " + " | ".join(head) + " |", "|" + "---|" * len(head)]
     for r in rows:
         ct = "-" if r["completion_time_s"] is None else f"{r['completion_time_s']:.2f}"
         cs = "-" if r["completion_steps"] is None else f"{r['completion_steps']:.0f}"
-        cells = [r["scenario"], f"{r['t2_s']:.4f}", r["latency_source"], str(r["episodes"])]
+        cells = [r["scenario"], f"{r['t2_s']:.4f}", r["latency_source"],
+                 "-" if r["m"] is None else f"{r['m']:g}", str(r["episodes"])]
         cells += [f"{v:.0f}" for v in r["success_pct"].values()]
         cells += [ct, cs, f"{r['mean_abs_jerk']:.2e}", f"{r['time_per_step_s']:.3f}"]
         lines.append("| " + " | ".join(cells) + " |")
@@ -307,6 +324,8 @@ def main(argv=None) -> int:
     ap.add_argument("--seed", type=int, default=1000, help="first seed (demonstrations: 0-49)")
     ap.add_argument("--steps", type=int, default=300, help="control steps per episode")
     ap.add_argument("--m", type=float, default=0.01, help="ensemble weight exp(-m i)")
+    ap.add_argument("--m-for", action="append", default=[], metavar="SCENARIO=M",
+                    help="another m for one scenario (its full name), e.g. 'X5 TEDA @paper=1.0'")
     ap.add_argument("--scenarios", nargs="*", default=None,
                     help="run only these (name prefixes; also the diagnostics, DIAGNOSTICS)")
     ap.add_argument("--x5-runner", choices=("qdq", "intsim"), default="intsim")
@@ -331,7 +350,7 @@ def main(argv=None) -> int:
         paper_source = f"x5 estimate, zoo:act ({Path(args.paper_artifact).name})"
     if paper_s is None and args.paper_latency is not None:
         paper_s, paper_source = args.paper_latency, "given (--paper-latency)"
-    scns = scenarios(trained_s, paper_s, paper_source, args.scenarios)
+    scns = with_m(scenarios(trained_s, paper_s, paper_source, args.scenarios), args.m, args.m_for)
     render = read_render(args.data, args.task)
     cfg = {"task": args.task, "artifact": str(args.artifact), "x5_runner": args.x5_runner,
            "steps": args.steps, "m": args.m, "render": render, "plot_dims": args.plot_dims,

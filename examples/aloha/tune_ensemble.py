@@ -6,12 +6,13 @@
 
 ACT averages the chunks that cover a step with weights ``exp(-m * i)``, ``i = 0`` the
 oldest: ``m`` sets how fast new observations take over from older plans (ACT uses 0.01
-with chunks of 100). It is a property of the policy, so it is chosen once per policy, on
-the ``PC`` scenario of ``evaluate.py`` (float model, ensemble, the PC latency profile),
-on seeds that neither the demonstrations (0-49) nor the evaluation (1000-1024) use
-(default 2000-2007). ``evaluate.py --m`` then applies the chosen value to every scenario
-that ensembles (PC and TEDA); the X5 baseline executes one action per prediction and
-has no ``m``.
+with chunks of 100). The best value depends on the policy and on how often chunks come
+(every step for the blocking ensemble, every D steps under TEDA), so it is chosen per
+scenario of ``evaluate.py`` (``--scenario``, default ``PC``: float model, ensemble, the
+PC latency profile), on seeds that neither the demonstrations (0-49) nor the
+evaluation (1000-1024) use (default 2000-2007). ``evaluate.py --m`` (and ``--m-for
+SCENARIO=M``) then apply the chosen values; the X5 baseline executes one action per
+prediction and has no ``m``.
 
 Writes ``OUT/episodes.jsonl`` and ``OUT/results.json`` (success per ``m``, the chosen
 one: most successes, then the highest mean max reward, then the smallest ``m``) and
@@ -28,13 +29,17 @@ from pathlib import Path
 
 import numpy as np
 
-from evaluate import PC_T1, PC_T2, Scenario, _job, read_render
+from evaluate import _job, artifact_latency, chunk_size, read_render, scenarios
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--task", default="transfer_cube")
     ap.add_argument("--artifact", required=True, help="x5 artifact of the trained policy (its model.onnx runs)")
+    ap.add_argument("--scenario", default="PC",
+                    help="the evaluate.py scenario to tune, by its full name (e.g. 'X5 TEDA @paper')")
+    ap.add_argument("--paper-artifact", default=None, help="x5 artifact of zoo:act (for the @paper rows)")
+    ap.add_argument("--x5-runner", choices=("qdq", "intsim"), default="intsim")
     ap.add_argument("--m", type=float, nargs="+", default=[0.01, 0.03, 0.1, 0.3])
     ap.add_argument("--seed", type=int, default=2000, help="first validation seed")
     ap.add_argument("--episodes", type=int, default=8)
@@ -46,9 +51,15 @@ def main(argv=None) -> int:
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    scn = Scenario("PC", "PC", "ensemble", PC_T1, PC_T2, "Table IV (PC)")
-    base = {"task": args.task, "artifact": str(args.artifact), "x5_runner": "qdq", "steps": args.steps,
-            "render": read_render(args.data, args.task), "plot_dims": []}
+    paper_s = artifact_latency(args.paper_artifact) if args.paper_artifact else None
+    trained_s = artifact_latency(args.artifact)
+    found = [s for s in scenarios(trained_s or 0.0, paper_s, "x5 estimate, zoo:act") if s.name == args.scenario]
+    if not found or found[0].scheduler not in ("ensemble", "teda"):
+        raise SystemExit(f"--scenario {args.scenario!r}: not an ensembling scenario of evaluate.py "
+                         "(the @paper ones need --paper-artifact)")
+    scn = found[0]
+    base = {"task": args.task, "artifact": str(args.artifact), "x5_runner": args.x5_runner, "steps": args.steps,
+            "render": read_render(args.data, args.task), "plot_dims": [], "chunk": chunk_size(args.artifact)}
     seeds = list(range(args.seed, args.seed + args.episodes))
     jobs = [(scn.to_dict(), seed, {**base, "m": m}, None) for m in args.m for seed in seeds]
     print(f"{len(jobs)} episodes ({len(args.m)} values of m x {len(seeds)} seeds)", flush=True)

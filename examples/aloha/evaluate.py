@@ -41,6 +41,7 @@ from __future__ import annotations
 import argparse
 import json
 import multiprocessing as mp
+import re
 import os
 import time
 from dataclasses import dataclass
@@ -368,7 +369,7 @@ def main(argv=None) -> int:
         for scn in scns:
             if (scn.name, seed) in have:
                 continue
-            slug = scn.name.replace(" ", "_").replace("@", "")
+            slug = re.sub(r"[^A-Za-z0-9]+", "_", scn.name).strip("_")
             plot = str(out / f"chunks_{slug}.png") if seed == seeds[0] else None
             jobs.append((scn.to_dict(), seed, cfg, plot))
     print(f"{len(jobs)} episodes to run ({len(scns)} scenarios x {len(seeds)} seeds, "

@@ -607,6 +607,23 @@ def model_to_proto(model: ir.Model) -> onnx.ModelProto:
         return ir.serde.serialize_model(model)
 
 
+def proto_shell(proto: onnx.ModelProto) -> onnx.ModelProto:
+    """A new ModelProto with ``proto``'s metadata, opsets, functions, nodes, inputs, outputs
+    and value infos, and no initializers: the caller decides which to carry, and how."""
+    shell = onnx.ModelProto()
+    for name in ("ir_version", "producer_name", "producer_version", "domain", "model_version"):
+        setattr(shell, name, getattr(proto, name))
+    shell.opset_import.extend(proto.opset_import)
+    shell.functions.extend(proto.functions)
+    graph, out = proto.graph, shell.graph
+    out.name = graph.name
+    out.node.extend(graph.node)
+    out.input.extend(graph.input)
+    out.output.extend(graph.output)
+    out.value_info.extend(graph.value_info)
+    return shell
+
+
 def save_model(
     model: ir.Model, path: str | os.PathLike, *, external_data_threshold: int = 1 << 30
 ) -> Path:

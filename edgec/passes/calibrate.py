@@ -505,17 +505,8 @@ def _observer_model(source: Any, tensors: Sequence[str], histograms: bool) -> tu
     from edgec import ir as eir
 
     proto = source if isinstance(source, onnx.ModelProto) else eir.model_to_proto(source)
-    model = onnx.ModelProto()
-    for name in ("ir_version", "producer_name", "producer_version", "domain", "model_version"):
-        setattr(model, name, getattr(proto, name))
-    model.opset_import.extend(proto.opset_import)
-    model.functions.extend(proto.functions)
+    model = eir.proto_shell(proto)
     graph, out = proto.graph, model.graph
-    out.name = graph.name
-    out.node.extend(graph.node)
-    out.input.extend(graph.input)
-    out.output.extend(graph.output)
-    out.value_info.extend(graph.value_info)
     in_memory: dict[str, np.ndarray] = {}
     for t in graph.initializer:
         if t.data_location == onnx.TensorProto.EXTERNAL or len(t.raw_data) <= _IN_MEMORY_BYTES:

@@ -304,17 +304,10 @@ _SKELETON_KEEP_ELEMENTS = 4096  # initializers up to this size keep their data (
 def _skeleton(proto: onnx.ModelProto) -> onnx.ModelProto:
     """The model for shape inference: small initializers (shapes, axes, scalars) kept, the
     data of large ones (weights) dropped, each declared as an input of its type and dims."""
-    skeleton = onnx.ModelProto()
-    for field in ("ir_version", "producer_name", "domain", "model_version"):
-        setattr(skeleton, field, getattr(proto, field))
-    skeleton.opset_import.extend(proto.opset_import)
-    skeleton.functions.extend(proto.functions)
+    from edgec import ir as eir
+
+    skeleton = eir.proto_shell(proto)
     graph, out = proto.graph, skeleton.graph
-    out.name = graph.name
-    out.node.extend(graph.node)
-    out.input.extend(graph.input)
-    out.output.extend(graph.output)
-    out.value_info.extend(graph.value_info)
     for t in graph.initializer:  # the data of large ones is never copied
         if math.prod(t.dims) <= _SKELETON_KEEP_ELEMENTS:
             out.initializer.append(t)

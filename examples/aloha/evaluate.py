@@ -219,7 +219,8 @@ def run_episode(scn: Scenario, seed: int, cfg: dict, plot: str | None = None) ->
         report.plot(plot, dims=cfg["plot_dims"])
     res = robot.result()
     res.update({
-        "scenario": scn.name, "steps": s["steps"], "time_per_step_s": s["time_per_step_s"],
+        "scenario": scn.name, "m": m if scn.scheduler in ("ensemble", "teda") else None,
+        "steps": s["steps"], "time_per_step_s": s["time_per_step_s"],
         "t1_s": s["t1_s"], "t2_s": s["t2_s"], "t3_s": s["t3_s"], "t4_s": s["t4_s"],
         "predictions": s["predictions"], "dropped_actions": s["dropped_actions"],
         "underruns": s["underruns"], "mean_ensemble_size": s["mean_ensemble_size"],
@@ -233,6 +234,17 @@ def run_episode(scn: Scenario, seed: int, cfg: dict, plot: str | None = None) ->
 def _job(args):
     scn_dict, seed, cfg, plot = args
     return run_episode(Scenario(**scn_dict), seed, cfg, plot)
+
+
+def run_jobs(jobs: list, workers: int):
+    """Each job's episode result, as they finish: in ``workers`` spawned processes (each
+    keeps its sessions and simulator between episodes), or here when ``workers`` <= 1."""
+    if workers <= 1:
+        for job in jobs:
+            yield _job(job)
+        return
+    with mp.get_context("spawn").Pool(workers) as pool:
+        yield from pool.imap_unordered(_job, jobs)
 
 
 # ----------------------------------------------------------------------------- summary
@@ -296,7 +308,7 @@ def plot_success(rows: list[dict], task: str, path: Path) -> None:
     import matplotlib.pyplot as plt
 
     names = REWARD_NAMES[task]
-    fig, ax = plt.subplots(figsize=(8, 3.4))
+    fig, ax = plt.subplots(figsize=(10, 3.4))
     width = 0.8 / max(len(rows), 1)
     for i, r in enumerate(rows):
         x = np.arange(len(names)) + (i - (len(rows) - 1) / 2) * width
@@ -305,7 +317,7 @@ def plot_success(rows: list[dict], task: str, path: Path) -> None:
     ax.set_ylabel("success (%)")
     ax.set_ylim(0, 105)
     ax.set_title(f"{task}: subtasks reached, {rows[0]['episodes'] if rows else 0} episodes per scenario")
-    ax.legend(fontsize=7, loc="upper right")
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))
     fig.tight_layout()
     fig.savefig(path, dpi=90)
     plt.close(fig)
@@ -383,20 +395,15 @@ def main(argv=None) -> int:
             print(f"[{time.perf_counter() - t0:7.1f} s] {res['scenario']:<18} seed {res['seed']}: "
                   f"max reward {res['max_reward']:.0f}, {res['steps']} steps, {res['wall_s']:.1f} s", flush=True)
 
-        if args.workers > 1:
-            ctx = mp.get_context("spawn")
-            with ctx.Pool(args.workers, maxtasksperchild=None) as pool:
-                for res in pool.imap_unordered(_job, jobs):
-                    record(res)
-        else:
-            for job in jobs:
-                record(_job(job))
+        for res in run_jobs(jobs, args.workers):
+            record(res)
     rows = summarize(done, scns, args.task)
     result = {
         "task": args.task, "artifact": str(args.artifact), "x5_runner": args.x5_runner,
         "period_s": PERIOD_S, "t3_s": T3_S, "t4_s": T4_S, "steps": args.steps, "m": args.m,
         "seeds": seeds, "render": render, "scenarios": [s.to_dict() for s in scns],
-        "rows": rows, "wall_s": time.perf_counter() - t0,
+        "rows": rows, "wall_s": time.perf_counter() - t0,  # this invocation (a --resume: only its part)
+        "episodes_wall_s": float(sum(e["wall_s"] for e in done)),  # every episode, summed over workers
     }
     (out / "results.json").write_text(json.dumps(result, indent=1) + "\n")
     (out / "results.md").write_text(markdown(rows, args.task))

@@ -16,13 +16,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import time
 from pathlib import Path
 
 import numpy as np
 
-from evaluate import REWARD_NAMES, X5_T1, Scenario, _job, chunk_size, read_render
+from evaluate import REWARD_NAMES, X5_T1, Scenario, chunk_size, read_render, run_jobs
 
 
 def plot(rows: list[dict], task: str, scheduler: str, path: Path) -> None:
@@ -74,14 +73,12 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     results = []
     with open(out / "episodes.jsonl", "w") as log:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(max(args.workers, 1)) as pool:
-            for res in pool.imap_unordered(_job, jobs):
-                results.append(res)
-                log.write(json.dumps(res) + "\n")
-                log.flush()
-                print(f"[{time.perf_counter() - t0:6.1f} s] {res['scenario']} seed {res['seed']}: "
-                      f"max reward {res['max_reward']:.0f}", flush=True)
+        for res in run_jobs(jobs, args.workers):
+            results.append(res)
+            log.write(json.dumps(res) + "\n")
+            log.flush()
+            print(f"[{time.perf_counter() - t0:6.1f} s] {res['scenario']} seed {res['seed']}: "
+                  f"max reward {res['max_reward']:.0f}", flush=True)
     names = REWARD_NAMES[args.task]
     rows = []
     for scn in scns:

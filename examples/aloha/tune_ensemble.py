@@ -23,13 +23,12 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import time
 from pathlib import Path
 
 import numpy as np
 
-from evaluate import _job, artifact_latency, chunk_size, read_render, scenarios
+from evaluate import artifact_latency, chunk_size, read_render, run_jobs, scenarios
 
 
 def main(argv=None) -> int:
@@ -66,15 +65,12 @@ def main(argv=None) -> int:
     t0 = time.perf_counter()
     results = []
     with open(out / "episodes.jsonl", "w") as log:
-        ctx = mp.get_context("spawn")
-        with ctx.Pool(max(args.workers, 1)) as pool:
-            for job, res in zip(jobs, pool.imap(_job, jobs)):
-                res["m"] = job[2]["m"]
-                results.append(res)
-                log.write(json.dumps(res) + "\n")
-                log.flush()
-                print(f"[{time.perf_counter() - t0:6.1f} s] m {res['m']:<6g} seed {res['seed']}: "
-                      f"max reward {res['max_reward']:.0f}", flush=True)
+        for res in run_jobs(jobs, args.workers):
+            results.append(res)
+            log.write(json.dumps(res) + "\n")
+            log.flush()
+            print(f"[{time.perf_counter() - t0:6.1f} s] m {res['m']:<6g} seed {res['seed']}: "
+                  f"max reward {res['max_reward']:.0f}", flush=True)
     rows = []
     for m in args.m:
         eps = [r for r in results if r["m"] == m]

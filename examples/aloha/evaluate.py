@@ -247,6 +247,20 @@ def run_jobs(jobs: list, workers: int):
         yield from pool.imap_unordered(_job, jobs)
 
 
+def run_and_log(jobs: list, workers: int, path: Path, label) -> list[dict]:
+    """Run ``jobs`` (:func:`run_jobs`), writing each result to the JSON-lines file ``path``
+    as it finishes and printing ``label(result)`` with the elapsed time; returns them."""
+    t0 = time.perf_counter()
+    results = []
+    with open(path, "w") as log:
+        for res in run_jobs(jobs, workers):
+            results.append(res)
+            log.write(json.dumps(res) + "\n")
+            log.flush()
+            print(f"[{time.perf_counter() - t0:6.1f} s] {label(res)}: max reward {res['max_reward']:.0f}", flush=True)
+    return results
+
+
 # ----------------------------------------------------------------------------- summary
 
 

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evaluate import REWARD_NAMES, X5_T1, Scenario, chunk_size, read_render, run_jobs
+from evaluate import REWARD_NAMES, X5_T1, Scenario, chunk_size, read_render, run_and_log
 
 
 def plot(rows: list[dict], task: str, scheduler: str, path: Path) -> None:
@@ -71,14 +71,7 @@ def main(argv=None) -> int:
     jobs = [(s.to_dict(), seed, cfg, None) for s in scns for seed in seeds]
     print(f"{len(jobs)} episodes ({len(scns)} latencies x {len(seeds)} seeds)", flush=True)
     t0 = time.perf_counter()
-    results = []
-    with open(out / "episodes.jsonl", "w") as log:
-        for res in run_jobs(jobs, args.workers):
-            results.append(res)
-            log.write(json.dumps(res) + "\n")
-            log.flush()
-            print(f"[{time.perf_counter() - t0:6.1f} s] {res['scenario']} seed {res['seed']}: "
-                  f"max reward {res['max_reward']:.0f}", flush=True)
+    results = run_and_log(jobs, args.workers, out / "episodes.jsonl", lambda r: f"{r['scenario']} seed {r['seed']}")
     names = REWARD_NAMES[args.task]
     rows = []
     for scn in scns:

@@ -28,7 +28,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evaluate import artifact_latency, chunk_size, read_render, run_jobs, scenarios
+from evaluate import artifact_latency, chunk_size, read_render, run_and_log, scenarios
 
 
 def main(argv=None) -> int:
@@ -63,17 +63,10 @@ def main(argv=None) -> int:
     jobs = [(scn.to_dict(), seed, {**base, "m": m}, None) for m in args.m for seed in seeds]
     print(f"{len(jobs)} episodes ({len(args.m)} values of m x {len(seeds)} seeds)", flush=True)
     t0 = time.perf_counter()
-    results = []
-    with open(out / "episodes.jsonl", "w") as log:
-        for res in run_jobs(jobs, args.workers):
-            results.append(res)
-            log.write(json.dumps(res) + "\n")
-            log.flush()
-            print(f"[{time.perf_counter() - t0:6.1f} s] m {res['m']:<6g} seed {res['seed']}: "
-                  f"max reward {res['max_reward']:.0f}", flush=True)
+    results = run_and_log(jobs, args.workers, out / "episodes.jsonl", lambda r: f"m {r['m']:<6g} seed {r['seed']}")
     rows = []
     for m in args.m:
-        eps = [r for r in results if r["m"] == m]
+        eps = sorted((r for r in results if r["m"] == m), key=lambda r: r["seed"])
         rows.append({"m": m, "episodes": len(eps), "successes": sum(r["success"] for r in eps),
                      "mean_max_reward": float(np.mean([r["max_reward"] for r in eps])),
                      "max_rewards": [r["max_reward"] for r in eps]})

@@ -27,6 +27,7 @@ sys.path.insert(0, str(EXAMPLES))
 
 import deploy
 import evaluate
+import latency_sweep
 import train
 import tune_ensemble
 
@@ -112,3 +113,12 @@ def test_pipeline_smoke(tmp_path):
     tune = json.loads((tuned / "results.json").read_text())
     assert [r["m"] for r in tune["rows"]] == [0.01, 0.1] and tune["seeds"] == [2000]
     assert tune["chosen_m"] in (0.01, 0.1) and all(r["episodes"] == 1 for r in tune["rows"])
+
+    swept = tmp_path / "latency"
+    assert latency_sweep.main(["--task", "transfer_cube", "--artifact", str(out / "x5"), "--data", str(data),
+                               "--t2", "0.002", "0.05", "--episodes", "1", "--steps", "10",
+                               "--out", str(swept)]) == 0
+    sweep = json.loads((swept / "results.json").read_text())
+    assert [r["t2_s"] for r in sweep["rows"]] == [0.002, 0.05]
+    assert [r["delay_steps_mean"] for r in sweep["rows"]] == [1.0, 4.0]  # ceil((0.017 + t2) / 0.02)
+    assert (swept / "latency.png").is_file()

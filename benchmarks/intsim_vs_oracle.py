@@ -55,23 +55,9 @@ def depth_profile(proto, result, x, points: int = 10):
     """End to end (the simulator on its own values, the oracle on its own): the share of
     elements within one step at each quantized tensor, in graph order, sampled at
     ``points`` depths. Shows how per-layer float32 rounding differences compound."""
-    from edgec.backends.x5.intsim import _Q, _SegmentProgram
-    from edgec.passes.quantize import build_qdq, oracle_session
+    from edgec.backends.x5.intsim import per_node_match
 
-    qdq, dq = build_qdq(proto, result.params, extra_outputs=True)
-    oracle = oracle_session(qdq)
-    names = [o.name for o in oracle.get_outputs()]
-    values = dict(zip(names, oracle.run(names, dict(x))))
-    program = _SegmentProgram(proto, result.params)
-    env = dict(x)
-    rates = []
-    for step in program.steps:
-        step.run(env)
-        for name in step.node.output:
-            v = env.get(name)
-            if isinstance(v, _Q) and name in dq and dq[name] in values:
-                ref = np.rint(values[dq[name]].astype(np.float64) / v.scale)
-                rates.append((name, float(np.mean(np.abs(v.q - ref) <= 1.0 + 1e-6))))
+    rates = [(name, w / t) for name, (w, t) in per_node_match(proto, result, x, feed_oracle=False).items() if t]
     picks = sorted({round(i * (len(rates) - 1) / max(points - 1, 1)) for i in range(points)})
     return [{"index": i, "tensor": rates[i][0], "within_one_step": rates[i][1]} for i in picks]
 

@@ -522,9 +522,12 @@ def compare_to_oracle(sim_outputs: Mapping[str, np.ndarray], oracle_outputs: Map
     return result
 
 
-def per_node_match(proto: onnx.ModelProto, result: Any, inputs: Mapping[str, np.ndarray]) -> dict[str, tuple[int, int]]:
-    """Each quantized node fed the oracle's own inputs: per output, (elements within one
-    step of the oracle, elements). ``result`` is the quantize pass's QuantizationResult."""
+def per_node_match(proto: onnx.ModelProto, result: Any, inputs: Mapping[str, np.ndarray],
+                   feed_oracle: bool = True) -> dict[str, tuple[int, int]]:
+    """Each quantized node fed the oracle's own inputs: per output, in graph order,
+    (elements within one step of the oracle, elements). ``result`` is the quantize pass's
+    QuantizationResult. With ``feed_oracle=False`` the simulator runs on its own values
+    throughout (end to end: how per-node differences compound along the graph)."""
     from edgec.passes.quantize import build_qdq, oracle_session
 
     qdq, dq = build_qdq(proto, result.params, extra_outputs=True)
@@ -535,7 +538,7 @@ def per_node_match(proto: onnx.ModelProto, result: Any, inputs: Mapping[str, np.
     env = dict(inputs)
     counts: dict[str, tuple[int, int]] = {}
     for step in program.steps:
-        for name in step.node.input:
+        for name in step.node.input if feed_oracle else ():
             if name in dq and dq[name] in values and name in result.params.tensors:
                 scale = result.params.tensors[name]["scale"]
                 env[name] = _Q(np.rint(values[dq[name]].astype(np.float64) / scale), scale)

@@ -631,7 +631,7 @@ def calibrate(
         data, output_names, weights = _observer_model(proto if proto is not None else model, inner, histograms)
         options = ort.SessionOptions()
         options.log_severity_level = 3
-        if weights:  # views of the model's own bytes; kept alive with the session
+        if weights:  # arrays over the initializers' bytes; they and the OrtValues live as long as the session
             values = [ort.OrtValue.ortvalue_from_numpy(w) for w in weights.values()]
             options.add_external_initializers(list(weights), values)
         # Samples are independent: ``workers`` single-threaded runs in flight use the cores

@@ -340,29 +340,41 @@ def plot_success(rows: list[dict], task: str, path: Path) -> None:
 # ----------------------------------------------------------------------------- main
 
 
-def main(argv=None) -> int:
-    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+def add_episode_args(ap: argparse.ArgumentParser, *, seed: int, episodes: int, steps: int) -> None:
+    """The options every script that runs episodes takes (with its own defaults)."""
     ap.add_argument("--task", default="transfer_cube")
     ap.add_argument("--artifact", required=True, help="x5 artifact of the trained policy (deploy.py)")
+    ap.add_argument("--seed", type=int, default=seed, help="first seed (demonstrations: 0-49)")
+    ap.add_argument("--episodes", type=int, default=episodes)
+    ap.add_argument("--steps", type=int, default=steps, help="control steps per episode")
+    ap.add_argument("--x5-runner", choices=("qdq", "intsim"), default="intsim")
+    ap.add_argument("--workers", type=int, default=1)
+    ap.add_argument("--data", default=None,
+                    help="the demonstrations (their meta.json gives the render settings; "
+                         "default examples/aloha/data/TASK)")
+    ap.add_argument("--out", required=True)
+
+
+def episode_config(args: argparse.Namespace, m: float, plot_dims: list[int] | None = None) -> dict:
+    """What :func:`run_episode` needs besides the scenario and the seed."""
+    return {"task": args.task, "artifact": str(args.artifact), "x5_runner": args.x5_runner,
+            "steps": args.steps, "m": m, "render": read_render(args.data, args.task),
+            "plot_dims": plot_dims or [], "chunk": chunk_size(args.artifact)}
+
+
+def main(argv=None) -> int:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    add_episode_args(ap, seed=1000, episodes=25, steps=300)
     ap.add_argument("--paper-artifact", default=None, help="x5 artifact of zoo:act (its latency)")
     ap.add_argument("--paper-latency", type=float, default=None,
                     help="latency of the paper-size ACT when there is no --paper-artifact")
-    ap.add_argument("--episodes", type=int, default=25)
-    ap.add_argument("--seed", type=int, default=1000, help="first seed (demonstrations: 0-49)")
-    ap.add_argument("--steps", type=int, default=300, help="control steps per episode")
     ap.add_argument("--m", type=float, default=0.01, help="ensemble weight exp(-m i)")
     ap.add_argument("--m-for", action="append", default=[], metavar="SCENARIO=M",
                     help="another m for one scenario (its full name), e.g. 'X5 TEDA @paper=1.0'")
     ap.add_argument("--scenarios", nargs="*", default=None,
                     help="run only these (name prefixes; also the diagnostics, DIAGNOSTICS)")
-    ap.add_argument("--x5-runner", choices=("qdq", "intsim"), default="intsim")
-    ap.add_argument("--workers", type=int, default=1)
     ap.add_argument("--plot-dims", type=int, nargs="*", default=[7, 8, 9, 13],
                     help="action dims in the chunk plots (default: right arm waist, shoulder, elbow, gripper)")
-    ap.add_argument("--data", default=None,
-                    help="the demonstrations (their meta.json gives the render settings; "
-                         "default examples/aloha/data/TASK)")
-    ap.add_argument("--out", required=True)
     ap.add_argument("--resume", action="store_true")
     args = ap.parse_args(argv)
 
@@ -378,10 +390,7 @@ def main(argv=None) -> int:
     if paper_s is None and args.paper_latency is not None:
         paper_s, paper_source = args.paper_latency, "given (--paper-latency)"
     scns = with_m(scenarios(trained_s, paper_s, paper_source, args.scenarios), args.m, args.m_for)
-    render = read_render(args.data, args.task)
-    cfg = {"task": args.task, "artifact": str(args.artifact), "x5_runner": args.x5_runner,
-           "steps": args.steps, "m": args.m, "render": render, "plot_dims": args.plot_dims,
-           "chunk": chunk_size(args.artifact)}
+    cfg = episode_config(args, args.m, args.plot_dims)
     seeds = list(range(args.seed, args.seed + args.episodes))
     ep_path = out / "episodes.jsonl"
     done: list[dict] = []
@@ -415,7 +424,7 @@ def main(argv=None) -> int:
     result = {
         "task": args.task, "artifact": str(args.artifact), "x5_runner": args.x5_runner,
         "period_s": PERIOD_S, "t3_s": T3_S, "t4_s": T4_S, "steps": args.steps, "m": args.m,
-        "seeds": seeds, "render": render, "scenarios": [s.to_dict() for s in scns],
+        "seeds": seeds, "render": cfg["render"], "scenarios": [s.to_dict() for s in scns],
         "rows": rows, "wall_s": time.perf_counter() - t0,  # this invocation (a --resume: only its part)
         "episodes_wall_s": float(sum(e["wall_s"] for e in done)),  # every episode, summed over workers
     }

@@ -21,7 +21,7 @@ from pathlib import Path
 
 import numpy as np
 
-from evaluate import REWARD_NAMES, X5_T1, Scenario, chunk_size, read_render, run_and_log
+from evaluate import REWARD_NAMES, X5_T1, Scenario, add_episode_args, episode_config, run_and_log
 
 
 def plot(rows: list[dict], task: str, scheduler: str, path: Path) -> None:
@@ -46,25 +46,15 @@ def plot(rows: list[dict], task: str, scheduler: str, path: Path) -> None:
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--task", default="transfer_cube")
-    ap.add_argument("--artifact", required=True, help="x5 artifact of the trained policy")
+    add_episode_args(ap, seed=1000, episodes=10, steps=400)
     ap.add_argument("--scheduler", choices=("teda", "synchronous"), default="teda")
     ap.add_argument("--t2", type=float, nargs="+", default=[0.002, 0.02, 0.04, 0.06, 0.088])
     ap.add_argument("--m", type=float, default=0.01, help="ensemble weight exp(-m i) (TEDA)")
-    ap.add_argument("--seed", type=int, default=1000)
-    ap.add_argument("--episodes", type=int, default=10)
-    ap.add_argument("--steps", type=int, default=400)
-    ap.add_argument("--x5-runner", choices=("qdq", "intsim"), default="intsim")
-    ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--data", default=None, help="the demonstrations (render settings)")
-    ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    cfg = {"task": args.task, "artifact": str(args.artifact), "x5_runner": args.x5_runner,
-           "steps": args.steps, "m": args.m, "render": read_render(args.data, args.task),
-           "plot_dims": [], "chunk": chunk_size(args.artifact)}
+    cfg = episode_config(args, args.m)
     seeds = list(range(args.seed, args.seed + args.episodes))
     scns = [Scenario(f"X5 {args.scheduler} t2={t2:g}", "X5", args.scheduler, X5_T1, t2, "sweep")
             for t2 in args.t2]

@@ -28,24 +28,16 @@ from pathlib import Path
 
 import numpy as np
 
-from evaluate import artifact_latency, chunk_size, read_render, run_and_log, scenarios
+from evaluate import add_episode_args, artifact_latency, episode_config, run_and_log, scenarios
 
 
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    ap.add_argument("--task", default="transfer_cube")
-    ap.add_argument("--artifact", required=True, help="x5 artifact of the trained policy (its model.onnx runs)")
+    add_episode_args(ap, seed=2000, episodes=8, steps=400)
     ap.add_argument("--scenario", default="PC",
                     help="the evaluate.py scenario to tune, by its full name (e.g. 'X5 TEDA @paper')")
     ap.add_argument("--paper-artifact", default=None, help="x5 artifact of zoo:act (for the @paper rows)")
-    ap.add_argument("--x5-runner", choices=("qdq", "intsim"), default="intsim")
     ap.add_argument("--m", type=float, nargs="+", default=[0.01, 0.03, 0.1, 0.3])
-    ap.add_argument("--seed", type=int, default=2000, help="first validation seed")
-    ap.add_argument("--episodes", type=int, default=8)
-    ap.add_argument("--steps", type=int, default=400)
-    ap.add_argument("--workers", type=int, default=1)
-    ap.add_argument("--data", default=None, help="the demonstrations (render settings)")
-    ap.add_argument("--out", required=True)
     args = ap.parse_args(argv)
 
     out = Path(args.out)
@@ -57,10 +49,8 @@ def main(argv=None) -> int:
         raise SystemExit(f"--scenario {args.scenario!r}: not an ensembling scenario of evaluate.py "
                          "(the @paper ones need --paper-artifact)")
     scn = found[0]
-    base = {"task": args.task, "artifact": str(args.artifact), "x5_runner": args.x5_runner, "steps": args.steps,
-            "render": read_render(args.data, args.task), "plot_dims": [], "chunk": chunk_size(args.artifact)}
     seeds = list(range(args.seed, args.seed + args.episodes))
-    jobs = [(scn.to_dict(), seed, {**base, "m": m}, None) for m in args.m for seed in seeds]
+    jobs = [(scn.to_dict(), seed, episode_config(args, m), None) for m in args.m for seed in seeds]
     print(f"{len(jobs)} episodes ({len(args.m)} values of m x {len(seeds)} seeds)", flush=True)
     t0 = time.perf_counter()
     results = run_and_log(jobs, args.workers, out / "episodes.jsonl", lambda r: f"m {r['m']:<6g} seed {r['seed']}")

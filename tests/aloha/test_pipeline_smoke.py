@@ -51,23 +51,16 @@ def test_pipeline_smoke(tmp_path):
     data = _dataset(tmp_path)
     run = tmp_path / "run"
     weights = tmp_path / "policy.pt"
-    assert train.main([
-        "--data", str(data), "--out", str(run), "--steps", "3", "--batch", "2", "--chunk", "16",
-        "--hidden", "32", "--heads", "2", "--enc-layers", "1", "--dec-layers", "1",
-        "--vae-layers", "1", "--ff", "64", "--holdout", "1", "--include-failed", "--backbone", "resnet18",
-        "--log-every", "1", "--weights", str(weights), "--threads", "2",
-    ]) == 0
+    tiny = ["--data", str(data), "--batch", "2", "--chunk", "16", "--hidden", "32", "--heads", "2",
+            "--enc-layers", "1", "--dec-layers", "1", "--vae-layers", "1", "--ff", "64", "--holdout", "1",
+            "--include-failed", "--backbone", "resnet18", "--log-every", "1", "--threads", "2"]
+    assert train.main(tiny + ["--out", str(run), "--steps", "3", "--weights", str(weights)]) == 0
     log = [json.loads(line) for line in (run / "log.jsonl").read_text().splitlines()]
     assert [r["step"] for r in log] == [1, 2, 3] and all(np.isfinite(r["loss"]) for r in log)
     assert weights.is_file()
     # training goes on from inference weights: the step count continues
     more = tmp_path / "more"
-    assert train.main([
-        "--data", str(data), "--out", str(more), "--steps", "4", "--batch", "2", "--chunk", "16",
-        "--hidden", "32", "--heads", "2", "--enc-layers", "1", "--dec-layers", "1",
-        "--vae-layers", "1", "--ff", "64", "--holdout", "1", "--include-failed", "--backbone", "resnet18",
-        "--log-every", "1", "--init", str(weights), "--threads", "2",
-    ]) == 0
+    assert train.main(tiny + ["--out", str(more), "--steps", "4", "--init", str(weights)]) == 0
     assert [json.loads(line)["step"] for line in (more / "log.jsonl").read_text().splitlines()] == [4]
 
     out = tmp_path / "deploy"

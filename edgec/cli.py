@@ -19,6 +19,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from edgec.cli_info import models, passes, targets
 from edgec.errors import EdgecError, OptionError
 from edgec.zoo.resolve import ZOO_PREFIX, resolve_model
 
@@ -185,7 +186,7 @@ def _options(settings: tuple[str, ...], target: str, dtype: str | None) -> dict[
     "settings",
     multiple=True,
     metavar="PASS.OPTION=VALUE",
-    help="A pass option, or a target option (x5.dtype=int8).",
+    help="A pass option (see `edgec passes`), or a target option (x5.dtype=int8; see `edgec targets`).",
 )
 @click.option("--dtype", type=click.Choice(["int8", "int16"]), help="The target's quantization dtype (x5.dtype).")
 @click.option("--calib", help="Calibration data: FILE.npz, a directory of samples, or 'random'.")
@@ -222,7 +223,7 @@ def compile(
     byte_budget: int,
     quiet: bool,
 ) -> None:
-    """Compile MODEL (an ONNX file, or zoo:NAME; default: the bundled ACT) into an artifact."""
+    """Compile MODEL (an ONNX file, or zoo:NAME, see `edgec models`; default: the bundled ACT) into an artifact."""
     from edgec.compiler import CalibrationWarning, compile_model
     from edgec.ir.shapes import parse_input_shapes
     from edgec.summary import summary_table
@@ -510,49 +511,8 @@ def load_npz(path: Path, byte_budget: int = 4 << 30, what: str = "array file") -
     return read_arrays(path, byte_budget, what=what, error=OptionError)
 
 
-@cli.command()
-@click.pass_context
-def passes(ctx: click.Context) -> None:
-    """List the registered passes: kind, package, ordering, options (type = default)."""
-    from edgec.pipeline import describe_options
-
-    registry = _registry(ctx)
-    for name, cls in sorted(registry.passes.items()):
-        console.print(
-            f"[bold]{name}[/bold]  {cls.kind}  ({registry.info[('pass', name)].distribution})",
-            soft_wrap=True,
-            highlight=False,
-        )
-        console.print(f"    {cls.summary()}", soft_wrap=True, highlight=False, markup=False)
-        order = "; ".join(f"{k} {', '.join(v)}" for k, v in (("after", cls.after), ("before", cls.before)) if v)
-        if order:
-            console.print(f"    order: {order}", soft_wrap=True, highlight=False, markup=False)
-        for option, type_name, default in describe_options(cls.Options):
-            console.print(
-                f"    --set {name}.{option}: {type_name} = {default!r}", soft_wrap=True, highlight=False, markup=False
-            )
-
-
-@cli.command()
-@click.pass_context
-def targets(ctx: click.Context) -> None:
-    """List the registered backends (compilation targets)."""
-    from edgec.pipeline import describe_options
-
-    registry = _registry(ctx)
-    table = Table()
-    for col in ("name", "package", "pipeline", "options", "description"):
-        table.add_column(col)
-    for name, cls in sorted(registry.backends.items()):
-        options = "\n".join(f"{name}.{n}: {t} = {d!r}" for n, t, d in describe_options(cls.Options)) or "none"
-        table.add_row(
-            name,
-            registry.info[("backend", name)].distribution,
-            " > ".join(cls.default_pipeline),
-            options,
-            cls.description,
-        )
-    console.print(table)
+for _command in (passes, targets, models):
+    cli.add_command(_command)
 
 
 def main(argv: list[str] | None = None) -> None:

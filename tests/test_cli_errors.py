@@ -158,3 +158,13 @@ def test_calibration_data_for_a_pipeline_that_does_not_quantize_warns(tmp_path):
     samples = [{"x": np.zeros((1, 4), np.float32)}]
     with pytest.warns(CalibrationWarning, match="no quantize pass"):
         edgec.compile(tmp_path / "m.onnx", target="onnxruntime", output=tmp_path / "out", calibration=samples)
+
+
+def test_models_lists_every_bundled_model_with_its_inputs(capsys):
+    from edgec.zoo.export import zoo_names
+
+    code, out, _ = run_cli(["models"], capsys)
+    assert code == 0
+    for name in zoo_names():
+        assert f"zoo:{name}" in out
+    assert "qpos [1, 14]" in out and "image0 [1, 3, 480, 640]" in out

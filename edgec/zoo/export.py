@@ -57,6 +57,7 @@ __all__ = [
     "example_inputs",
     "export_onnx",
     "export_spec",
+    "zoo_entries",
     "zoo_names",
     "main",
 ]
@@ -241,6 +242,11 @@ _ENTRIES: dict[str, _Entry] = {
 
 def zoo_names() -> list[str]:
     return list(_ENTRIES)
+
+
+def zoo_entries() -> list[tuple[str, dict[str, tuple[int, ...]], tuple[str, ...], str]]:
+    """(name, input shapes, output names, description) of each bundled model, at its defaults, nothing built."""
+    return [(n, e.input_shapes(e.make_config({})), e.output_names, e.description) for n, e in _ENTRIES.items()]
 
 
 def _entry(name: str) -> _Entry:

@@ -41,7 +41,7 @@ def resolve_model(spec: str | os.PathLike, status: Callable[[str], None] | None 
     except ImportError as exc:
         raise OptionError(f"the bundled models need torch: pip install 'edgec[torch]' ({exc})") from None
     if name not in ZOO:
-        raise OptionError(f"unknown bundled model {name!r}; available: {', '.join(sorted(ZOO))}")
+        raise OptionError(f"unknown bundled model {name!r}; available (edgec models): {', '.join(sorted(ZOO))}")
     path = zoo_cache_dir() / f"{name}-{_zoo_digest()}.onnx"  # a new export when the zoo's code changes
     if not path.exists():
         if status is not None:

@@ -178,7 +178,7 @@ def test_python_api_resolves_zoo_specs(workdir, monkeypatch):
     artifact = edgec.compile("zoo:act", target="onnxruntime", output="out")
     assert artifact.report["model"] == "act"
     assert resolve.resolve_model("zoo:act") == cached
-    with pytest.raises(OptionError, match="unknown bundled model 'nope'; available: .*act"):
+    with pytest.raises(OptionError, match="unknown bundled model 'nope'; available.*act"):
         edgec.compile("zoo:nope", target="onnxruntime", output="out2")
     assert not (workdir / "out2").exists()
 

@@ -196,6 +196,7 @@ REPORT: dict[str, Field] = {
     "target": Field(string),
     "model": Field(string),
     "latency_ms": Field(optional(number(minimum=0.0))),
+    "latency_band": Field(_SECTION),
     "fps": Field(optional(number(minimum=0.0))),
     "bpu": Field(_SECTION),
     "cpu": Field(_SECTION),

@@ -1,7 +1,8 @@
 """The compile report: ``report.json`` for scripts, ``report.md`` for people.
 
 The JSON fields are a contract (see DESIGN.md): ``target, model, latency_ms, fps,
-bpu, cpu, transfers, ddr_bytes, isu, quantization, passes``. Backends fill the
+bpu, cpu, transfers, ddr_bytes, isu, quantization, passes`` (and ``latency_band``, the
+range a simulated latency is good to). Backends fill the
 fields that apply to them and leave the others ``null``.
 """
 
@@ -22,6 +23,8 @@ class CompileReport:
     target: str
     model: str
     latency_ms: float | None = None
+    # How far the latency can be trusted: {"low_ms", "high_ms", "basis", ...} (a simulator's estimate)
+    latency_band: dict[str, Any] | None = None
     fps: float | None = None
     bpu: dict[str, Any] | None = None
     cpu: dict[str, Any] | None = None
@@ -52,7 +55,7 @@ class CompileReport:
         lines = [f"# edgec report: {self.model} on {self.target}", ""]
         if self.latency_ms is not None:
             fps = f" ({self.fps:.1f} FPS)" if self.fps else ""
-            lines += [f"**Latency: {self.latency_ms:.3f} ms**{fps}", ""]
+            lines += [f"**Latency: {self.latency_ms:.3f} ms**{band_text(self.latency_ms, self.latency_band)}{fps}", ""]
         summary = [
             ("BPU", self.bpu),
             ("CPU", self.cpu),
@@ -85,6 +88,14 @@ class CompileReport:
                 lines.append(f"- ... and {len(distinct) - 200} more (see report.json)")
             lines.append("")
         return "\n".join(lines)
+
+
+def band_text(latency_ms: float, band: dict[str, Any] | None) -> str:
+    """`` (band 2.79-3.56 ms, +/- 12%)`` for a latency with a band, else nothing."""
+    if not band or latency_ms <= 0:
+        return ""
+    half = 100 * (band["high_ms"] - band["low_ms"]) / 2 / latency_ms
+    return f" (band {band['low_ms']:.3f}-{band['high_ms']:.3f} ms, +/- {half:.0f}%)"
 
 
 def _inline(value: Any) -> str:

@@ -8,7 +8,7 @@ from typing import Any
 from rich.table import Table
 
 from edgec.artifact import Artifact
-from edgec.report import human
+from edgec.report import band_text, human
 
 
 def summary_table(artifact: Artifact, output: Path) -> Table:
@@ -18,7 +18,8 @@ def summary_table(artifact: Artifact, output: Path) -> Table:
     size = sum(f.stat().st_size for f in Path(artifact.path).rglob("*") if f.is_file())
     table.add_row("artifact", f"{output} ({human('bytes', size)})")
     if report.get("latency_ms") is not None:
-        table.add_row("latency", f"{report['latency_ms']:.3f} ms ({report.get('fps') or 0:.1f} FPS)")
+        band = band_text(report["latency_ms"], report.get("latency_band"))
+        table.add_row("latency", f"{report['latency_ms']:.3f} ms{band} ({report.get('fps') or 0:.1f} FPS)")
     for key in ("bpu", "cpu", "transfers", "isu", "quantization"):
         if report.get(key):
             items = report[key].items()

@@ -11,6 +11,7 @@ from x5_helpers import HEADER, model_from_text, node
 
 from edgec.analysis import model_macs, node_macs, param_count
 from edgec.backends.x5.cost import CostModel, op_class
+from edgec.backends.x5.mac_array import MacShape, array_fill, mac_shape
 from edgec.backends.x5.hardware import HARDWARE_FILE, load_hardware
 
 CONV_RELU = (
@@ -96,6 +97,73 @@ def test_bpu_op_is_max_of_compute_and_memory_plus_overhead():
     assert 0 < conv.utilisation < model.hw["bpu_mac_efficiency"]["conv"] + 1e-9
     relu = CostModel(dtype="int8").estimate(m).ops[1]
     assert relu.bound == "fused" and relu.fused_into == "c"
+
+
+GROUPED = (
+    HEADER
+    + """
+g (float[1,256,28,28] x) => (float[1,256,28,28] y) <float[256,64,3,3] w = {0.1}> {
+    y = Conv <pads = [1, 1, 1, 1], group = 4> (x, w)
+}"""
+)
+DENSE_64 = (
+    HEADER
+    + """
+g (float[1,64,28,28] x) => (float[1,64,28,28] y) <float[64,64,3,3] w = {0.1}> {
+    y = Conv <pads = [1, 1, 1, 1]> (x, w)
+}"""
+)
+RESNEXT_GROUPS = (
+    HEADER
+    + """
+g (float[1,128,28,28] x) => (float[1,128,28,28] y) <float[128,4,3,3] w = {0.1}> {
+    y = Conv <pads = [1, 1, 1, 1], group = 32> (x, w)
+}"""
+)
+
+
+def _compute_per_mac(text: str, dtype: str = "int8") -> float:
+    m = model_from_text(text)
+    cost = CostModel(dtype=dtype).bpu_op(node(m, "y"), {"y": "bpu"})
+    return cost.compute_s / cost.macs
+
+
+@pytest.mark.parametrize("dtype", ["int8", "int16"])
+def test_grouped_conv_costs_what_a_dense_conv_costs_at_equal_lane_fill(dtype):
+    """The rule (docs/x5-cost-model.md): a group runs as a dense conv on the same array, so at
+    equal lane fill (64 channels per group: the 16 lanes full) it costs the same per MAC."""
+    m = model_from_text(GROUPED)
+    assert op_class(node(m, "y")) == "grouped" and array_fill(mac_shape(node(m, "y")), 16) == 1.0
+    ratio = _compute_per_mac(GROUPED, dtype) / _compute_per_mac(DENSE_64, dtype)
+    assert 0.5 <= ratio <= 2.0 and ratio == pytest.approx(1.0)
+
+
+def test_lane_fill_of_grouped_and_depthwise_convs():
+    lanes = 16
+    # one group per tile: reduction over channels per group x taps, outputs per group
+    assert array_fill(MacShape(64 * 9, 64, groups=4, taps=9), lanes) == 1.0
+    # groups packed on the block diagonal: depthwise 1/16, 4-channel groups 1/4, 8-channel 1/2
+    assert array_fill(MacShape(9, 1, groups=64, taps=9), lanes) == pytest.approx(1 / 16)
+    assert array_fill(MacShape(4 * 9, 4, groups=32, taps=9), lanes) == pytest.approx(1 / 4)
+    assert array_fill(MacShape(8 * 9, 8, groups=16, taps=9), lanes) == pytest.approx(1 / 2)
+    # a dense conv: 3 input channels x 9 taps fill 27 of 32 reduction lanes
+    assert array_fill(MacShape(27, 64, taps=9), lanes) == pytest.approx(27 / 32)
+    # ResNeXt-50's 4-channel groups: 4x a dense conv's cost per MAC, a quarter of a depthwise conv's
+    resnext = _compute_per_mac(RESNEXT_GROUPS) / _compute_per_mac(DENSE_64)
+    depthwise = _compute_per_mac(DEPTHWISE) / _compute_per_mac(DENSE_64)
+    assert resnext == pytest.approx(4.0) and depthwise == pytest.approx(16.0)
+
+
+def test_conv_transpose_groups_read_the_weight_the_other_way():
+    text = (
+        HEADER
+        + """
+g (float[1,32,8,8] x) => (float[1,32,16,16] y) <float[32,8,2,2] w = {0.1}> {
+    y = ConvTranspose <strides = [2, 2], group = 4> (x, w)
+}"""
+    )
+    shape = mac_shape(node(model_from_text(text), "y"))
+    assert shape == MacShape(8 * 4, 8, groups=4, taps=4) and shape.input_channels == 8
 
 
 def test_int16_and_depthwise_cost_more_per_mac():

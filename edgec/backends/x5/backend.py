@@ -44,6 +44,7 @@ from edgec.backends.x5.hardware import load_hardware
 from edgec.backends.x5.ops import X5OperatorSupport
 from edgec.backends.x5.report_md import blocks_table, cpu_nodes_table, decisions_text, time_table, top_layers_table
 from edgec.backends.x5.trace import write_trace
+from edgec.backends.x5.uncertainty import coverage_text, latency_band
 from edgec.errors import BackendError, OptionError
 from edgec.pipeline import Diagnostic, PassContext, PipelineResult
 from edgec.placement import PartitionResult, annotate, partition_model
@@ -259,6 +260,7 @@ class X5Backend:
             target=self.name,
             model=ctx.model_name or model.graph.name or "model",
             latency_ms=latency_ms,
+            latency_band=latency_band(estimate).to_dict(),
             fps=1e3 / latency_ms if latency_ms > 0 else None,
             bpu={
                 "nodes": list(partition.placement.values()).count("bpu"),
@@ -311,6 +313,7 @@ class X5Backend:
             report.notes.append("calibrated on random inputs (no --calib): accuracy unknown, so none is reported")
         report.sections += [
             ("Where the time goes", time_table(estimate)),
+            ("How far the estimate can be trusted", coverage_text(estimate)),
             ("Time by block", blocks_table(estimate)),
             ("Top 10 layers", top_layers_table(estimate, 10, dict(self.hardware["bpu_mac_efficiency"]))),
             ("CPU nodes", cpu_nodes_table(estimate, partition)),

@@ -4,11 +4,10 @@ Every constant comes from ``hardware.json`` (documented there and in
 docs/x5-cost-model.md). The model, per inference:
 
 - **BPU op**: ``max(compute cycles, DDR cycles) + fixed overhead``. Compute cycles of a
-  MAC op are ``MACs / (peak MACs/cycle[dtype] x utilisation)``, where utilisation is a
-  base efficiency times the fraction of the MAC array's reduction and output lanes the
-  op fills (the reduction runs over input channels per group x kernel taps). A
-  depthwise conv uses only the diagonal of the array's input x output cross product
-  (each output channel reads its own input channel), 1/lanes of it: far less efficient. Other ops process ``elements/cycle[class]`` (vector unit).
+  MAC op are ``MACs / (peak MACs/cycle[dtype] x utilisation)``, where utilisation is the
+  conv efficiency times the fraction of the MAC array's lanes the op fills
+  (:mod:`edgec.backends.x5.mac_array`: dense, grouped and depthwise convs by one rule).
+  Other ops process ``elements/cycle[class]`` (vector unit).
   DDR bytes are the weights (always read) plus every activation too large to stay in the
   on-chip buffer (written by its producer, read by its consumers). Activation functions
   right after a MAC op (Relu, Clip, the SiLU Mul ...) are fused into it.
@@ -26,162 +25,20 @@ latency is the sum of everything above, laid out on a timeline for the trace.
 
 from __future__ import annotations
 
-import math
 from collections.abc import Iterable, Iterator, Mapping
 
 import onnx_ir as ir
 
 from edgec import ir as eir
-from edgec.analysis import node_macs, num_elements, static_shape
+from edgec.analysis import node_macs, num_elements
 from edgec.backends.x5.estimate import Estimate, OpCost, TransferCost, build_timeline
 from edgec.backends.x5.hardware import Hardware, load_hardware
+from edgec.backends.x5.mac_array import node_fill
+from edgec.backends.x5.opclass import ACTIVATION_OPS, MAC_CLASSES, op_class
 from edgec.backends.x5.ops import activations
 from edgec.placement import UNIT_KEY, PartitionResult, Transfer, Unit
 
-# op classes -----------------------------------------------------------------------------
-FREE_OPS = frozenset(
-    {
-        "Reshape",
-        "Flatten",
-        "Squeeze",
-        "Unsqueeze",
-        "Identity",
-        "Constant",
-        "Shape",
-        "Dropout",
-        "Size",
-        "ConstantOfShape",
-        "Cast",
-        "CastLike",
-    }
-)
-ACTIVATION_OPS = frozenset(
-    {
-        "Relu",
-        "LeakyRelu",
-        "PRelu",
-        "Clip",
-        "Sigmoid",
-        "HardSigmoid",
-        "HardSwish",
-        "Tanh",
-        "Elu",
-        "Selu",
-        "Gelu",
-        "Softplus",
-        "Mish",
-        "Swish",
-    }
-)
-ELEMENTWISE_OPS = ACTIVATION_OPS | frozenset(
-    {
-        "Add",
-        "Sub",
-        "Mul",
-        "Div",
-        "Pow",
-        "Sqrt",
-        "Reciprocal",
-        "Exp",
-        "Log",
-        "Abs",
-        "Neg",
-        "Max",
-        "Min",
-        "Sum",
-        "Mean",
-        "Erf",
-        "Where",
-        "Equal",
-        "Less",
-        "Greater",
-        "Not",
-        "And",
-        "Or",
-        "Sin",
-        "Cos",
-        "Floor",
-        "Ceil",
-        "Round",
-        "Sign",
-        "BatchNormalization",
-        "InstanceNormalization",
-    }
-)
-NORMALIZE_OPS = frozenset(
-    {
-        "Softmax",
-        "LogSoftmax",
-        "LayerNormalization",
-        "GroupNormalization",
-        "ReduceMean",
-        "ReduceSum",
-        "ReduceMax",
-        "ReduceMin",
-        "ReduceL2",
-        "ReduceProd",
-        "ArgMax",
-        "ArgMin",
-        "TopK",
-        "LpNormalization",
-        "SimplifiedLayerNormalization",
-    }
-)
-POOL_OPS = frozenset({"MaxPool", "AveragePool", "GlobalAveragePool", "GlobalMaxPool", "LpPool"})
-DATA_OPS = frozenset(
-    {
-        "Concat",
-        "Split",
-        "Slice",
-        "Transpose",
-        "Gather",
-        "GatherElements",
-        "GatherND",
-        "Resize",
-        "Upsample",
-        "Pad",
-        "Tile",
-        "Expand",
-        "DepthToSpace",
-        "SpaceToDepth",
-        "ScatterND",
-        "ScatterElements",
-        "Range",
-        "NonZero",
-        "Trilu",
-    }
-)
-# On the BPU a Concat is its producers writing into slices of one buffer and a Split its
-# consumers reading slices of it: no data moves, only the op's fixed overhead remains.
-ALIAS_OPS = frozenset({"Concat", "Split"})
-MAC_CLASSES = ("conv", "depthwise", "matmul")
-
-
-def op_class(node: ir.Node) -> str:
-    """The cost class of a node: conv, depthwise, matmul, elementwise, normalize, pool,
-    data, alias (Concat/Split), free (views, constants), or other."""
-    op = node.op_type
-    if op in ("Conv", "ConvTranspose", "ConvInteger", "QLinearConv"):
-        group = node.attributes.get("group")
-        return "depthwise" if group is not None and group.as_int() > 1 else "conv"
-    if op in ("Gemm", "MatMul", "MatMulInteger", "QLinearMatMul", "Einsum", "LSTM", "GRU", "RNN"):
-        weights = [v for v in node.inputs[:2] if v is not None]
-        if op in ("MatMul", "Einsum") and not any(eir.is_constant(v) for v in weights):
-            return "matmul"  # activation x activation (attention): no resident weights
-        return "conv"  # a Gemm / MatMul with a weight is a 1x1 conv on the BPU
-    if op in FREE_OPS:
-        return "free"
-    if op in ALIAS_OPS:
-        return "alias"
-    if op in ELEMENTWISE_OPS:
-        return "elementwise"
-    if op in NORMALIZE_OPS:
-        return "normalize"
-    if op in POOL_OPS:
-        return "pool"
-    if op in DATA_OPS:
-        return "data"
-    return "other"
+__all__ = ["CostModel", "op_class"]
 
 
 # the model ------------------------------------------------------------------------------
@@ -196,34 +53,6 @@ def _weight_elements(node: ir.Node) -> int:
 
 def _elements(values: Iterable[ir.Value | None]) -> int:
     return sum((num_elements(v) or 0) for v in values if v is not None)
-
-
-def _lane_fill(channels: int, lanes: int) -> float:
-    if channels <= 0:
-        return 1.0
-    return channels / (math.ceil(channels / lanes) * lanes)
-
-
-def _mac_shape(node: ir.Node) -> tuple[int, int]:
-    """(reduction channels, output channels) the MAC array sees for a MAC op."""
-    op = node.op_type
-    if op in ("Conv", "ConvInteger", "QLinearConv", "ConvTranspose"):
-        w = static_shape(node.inputs[3 if op == "QLinearConv" else 1])
-        if w is None or len(w) < 2:
-            return (0, 0)
-        taps = math.prod(w[2:])  # the array reduces over input channels x kernel taps
-        if op == "ConvTranspose":
-            return (w[0] * taps, w[1])
-        return (w[1] * taps, w[0])
-    a = static_shape(node.inputs[0])
-    out = static_shape(node.outputs[0])
-    if a is None or out is None or not a or not out:
-        return (0, 0)
-    if op == "Gemm":
-        t = node.attributes.get("transA")
-        k = a[0] if t is not None and t.as_int() else a[-1]
-        return (k, out[-1])
-    return (a[-1], out[-1])
 
 
 def _fusable_activation(node: ir.Node, unit: Mapping[str, str]) -> str | None:
@@ -327,15 +156,9 @@ class CostModel:
             to_ddr = v.is_graph_output() or not self._on_chip(v) or any(unit.get(c.name) != "bpu" for c, _ in v.uses())
             ddr += (num_elements(v) or 0) * nbytes if to_ddr else 0
         peak = hw["bpu_macs_per_cycle"][dtype]
-        if cls in MAC_CLASSES:
-            cin, cout = _mac_shape(node)
-            lanes = hw["bpu_mac_lanes"][dtype]
-            if cls == "depthwise":  # each output channel reads only its own input channel: the
-                # array's input x output cross product is used on its diagonal only
-                fill = _lane_fill(cin, lanes) / lanes
-            else:
-                fill = _lane_fill(cin, lanes) * _lane_fill(cout, lanes)
-            util = hw["bpu_mac_efficiency"][cls] * fill
+        if cls in MAC_CLASSES:  # grouped and depthwise convs: the conv's efficiency at their own fill
+            fill = node_fill(node, hw["bpu_mac_lanes"][dtype])
+            util = hw["bpu_mac_efficiency"]["matmul" if cls == "matmul" else "conv"] * fill
             compute = macs / (peak * util) if macs else 0.0
         else:
             rate = hw["bpu_elements_per_cycle"][cls if cls in hw["bpu_elements_per_cycle"] else "other"][dtype]

@@ -11,8 +11,8 @@ from x5_helpers import HEADER, model_from_text, node
 
 from edgec.analysis import model_macs, node_macs, param_count
 from edgec.backends.x5.cost import CostModel, op_class
-from edgec.backends.x5.mac_array import MacShape, array_fill, mac_shape
 from edgec.backends.x5.hardware import HARDWARE_FILE, load_hardware
+from edgec.backends.x5.mac_array import MacShape, array_fill, mac_shape
 
 CONV_RELU = (
     HEADER

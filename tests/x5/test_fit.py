@@ -130,3 +130,38 @@ def test_band_scales_each_side_by_its_calibration():
     assert rows == {("bpu", "Conv (depthwise)"), ("cpu", "Add")}
     text = coverage_text(est, calibration)
     assert "Conv (depthwise)" in text and "| CPU | Add |" in text
+
+
+GROUPED_NET = (
+    HEADER
+    + """
+g (float[1,32,16,16] x) => (float[1,32,16,16] y) <float[32,8,3,3] w1 = {0.1}, float[32,32,1,1] w2 = {0.1}> {
+    a = Conv <pads = [1, 1, 1, 1], group = 4> (x, w1)
+    b = Relu (a)
+    y = Conv (b, w2)
+}"""
+)
+
+
+def test_artifact_reports_its_band_and_the_ops_outside_the_calibration(tmp_path):
+    from rich.console import Console
+
+    from edgec import ir as eir
+    from edgec.compiler import compile_model
+    from edgec.summary import summary_table
+
+    path = tmp_path / "grouped.onnx"
+    eir.save_model(model_from_text(GROUPED_NET), path)
+    art = compile_model(
+        path, "x5", tmp_path / "out", calibration="random", options={"partition": {"cost_aware": "false"}}
+    )
+    r = art.report
+    band = r["latency_band"]
+    assert band["low_ms"] < r["latency_ms"] < band["high_ms"] and "leave-one-out" in band["basis"]
+    md = (art.path / "report.md").read_text()
+    assert f"band {band['low_ms']:.3f}-{band['high_ms']:.3f} ms" in md.splitlines()[2]
+    trust = md.split("## How far the estimate can be trusted")[1].split("\n## ")[0]
+    assert "| BPU | Conv (grouped) | 1 |" in trust and "int8; this model's BPU ops are int16" in trust
+    console = Console(record=True, width=200)
+    console.print(summary_table(art, tmp_path / "out"))
+    assert f"band {band['low_ms']:.3f}-{band['high_ms']:.3f} ms" in console.export_text()

@@ -256,11 +256,14 @@ class X5Backend:
         bpu_ops = [o for o in estimate.ops_on("bpu") if o.bound != "free"]
         cpu_ops = [o for o in estimate.ops_on("cpu") if o.bound != "free"]
         breakdown = estimate.breakdown_ms()
+        band = latency_band(estimate).to_dict()
+        if self.options.hardware:  # the calibration's errors are those of the bundled constants
+            band["basis"] += f"; measured for the bundled hardware.json, not for {self.options.hardware}"
         report = CompileReport(
             target=self.name,
             model=ctx.model_name or model.graph.name or "model",
             latency_ms=latency_ms,
-            latency_band=latency_band(estimate).to_dict(),
+            latency_band=band,
             fps=1e3 / latency_ms if latency_ms > 0 else None,
             bpu={
                 "nodes": list(partition.placement.values()).count("bpu"),

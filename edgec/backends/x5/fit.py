@@ -8,12 +8,12 @@ the calibration set is costed once per on-chip size with the others at reference
 the same number :class:`~edgec.backends.x5.cost.CostModel` gives (checked by
 :func:`features`).
 
-A fit minimises the RMS log error over the models it is given, plus a small pull
-(:data:`PRIOR_WEIGHT`) towards the middle of the grid that only decides between fits that are
-equally good: with four models and four constants several are. :func:`leave_one_out` fits
-each model's constants on the others and predicts it; :func:`sensitivity` says how far each
-constant can be pinned away from its fit before the leave-one-out worst error grows by
-``points``.
+A fit minimises the weighted RMS log error over the models it is given (``Features.weight``),
+plus a small pull (:data:`PRIOR_WEIGHT`) towards the middle of the grid that only decides
+between fits that are equally good: with as many constants as models, several are.
+:func:`leave_one_out` fits each model's constants on the others and predicts it;
+:func:`sensitivity` says how far each constant can be pinned away from its fit before the
+leave-one-out worst error grows by ``points``.
 """
 
 from __future__ import annotations

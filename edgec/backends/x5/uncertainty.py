@@ -71,10 +71,9 @@ def latency_band(estimate: Estimate, calibration: dict[str, Any] | None = None) 
     cpu_pct = float(calibration["cpu"]["band_pct"])
     half = (b["bpu"] + b["quantize"] + b["runtime"]) * bpu_pct / 100 + (b["cpu"] + b["transfers"]) * cpu_pct / 100
     total = estimate.latency_s * 1e3
-    basis = (
-        f"BPU side +/- {bpu_pct:g}% ({calibration['bpu']['basis_' + ('fit' if estimate.dtype == 'int8' else 'other')]}), "
-        f"CPU side +/- {cpu_pct:g}% ({calibration['cpu']['basis']})"
-    )
+    side = calibration["bpu"]
+    bpu_basis = side["basis_fit"] if estimate.dtype == side["dtype"] else side["basis_other"]
+    basis = f"BPU side +/- {bpu_pct:g}% ({bpu_basis}), CPU side +/- {cpu_pct:g}% ({calibration['cpu']['basis']})"
     return LatencyBand(max(total - half, 0.0), total + half, bpu_pct, cpu_pct, basis)
 
 

@@ -44,6 +44,7 @@ from edgec.backends.x5.hardware import load_hardware
 from edgec.backends.x5.ops import X5OperatorSupport
 from edgec.backends.x5.report_md import blocks_table, cpu_nodes_table, decisions_text, time_table, top_layers_table
 from edgec.backends.x5.trace import write_trace
+from edgec.backends.x5.uncertainty import coverage_text, latency_band
 from edgec.errors import BackendError, OptionError
 from edgec.pipeline import Diagnostic, PassContext, PipelineResult
 from edgec.placement import PartitionResult, annotate, partition_model
@@ -255,10 +256,14 @@ class X5Backend:
         bpu_ops = [o for o in estimate.ops_on("bpu") if o.bound != "free"]
         cpu_ops = [o for o in estimate.ops_on("cpu") if o.bound != "free"]
         breakdown = estimate.breakdown_ms()
+        band = latency_band(estimate).to_dict()
+        if self.options.hardware:  # the calibration's errors are those of the bundled constants
+            band["basis"] += f"; measured for the bundled hardware.json, not for {self.options.hardware}"
         report = CompileReport(
             target=self.name,
             model=ctx.model_name or model.graph.name or "model",
             latency_ms=latency_ms,
+            latency_band=band,
             fps=1e3 / latency_ms if latency_ms > 0 else None,
             bpu={
                 "nodes": list(partition.placement.values()).count("bpu"),
@@ -311,6 +316,7 @@ class X5Backend:
             report.notes.append("calibrated on random inputs (no --calib): accuracy unknown, so none is reported")
         report.sections += [
             ("Where the time goes", time_table(estimate)),
+            ("How far the estimate can be trusted", coverage_text(estimate)),
             ("Time by block", blocks_table(estimate)),
             ("Top 10 layers", top_layers_table(estimate, 10, dict(self.hardware["bpu_mac_efficiency"]))),
             ("CPU nodes", cpu_nodes_table(estimate, partition)),

@@ -40,6 +40,7 @@ import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
+from edgec.backends.x5.kernels import PreparedConv, conv2d_int
 from edgec.errors import BackendError
 from edgec.placement import PartitionResult
 from edgec.quant import NodeQuant, QuantParams, bias_scales, bias_values, qmax, qrange, quantize_weight
@@ -73,76 +74,6 @@ def _requantize(acc: np.ndarray, multiplier: np.ndarray | float, dtype: str, rel
         np.maximum(acc, 0.0, out=acc)
     lo, hi = qrange(dtype)
     return np.clip(acc, lo, hi, out=acc)
-
-
-# --------------------------------------------------------------------------- kernels
-
-
-def conv2d_int(
-    x: np.ndarray,
-    w: np.ndarray,
-    *,
-    strides: Sequence[int] = (1, 1),
-    pads: Sequence[int] = (0, 0, 0, 0),
-    dilations: Sequence[int] = (1, 1),
-    group: int = 1,
-) -> np.ndarray:
-    """2D convolution of float64 integer tensors, exact (im2col + float64 GEMM)."""
-    n, c, h, wd = x.shape
-    m, cg, kh, kw = w.shape
-    pt, pl, pb, pr = pads
-    sh, sw = strides
-    dh, dw = dilations
-    if any(pads):
-        x = np.pad(x, ((0, 0), (0, 0), (pt, pb), (pl, pr)))
-    oh = (h + pt + pb - dh * (kh - 1) - 1) // sh + 1
-    ow = (wd + pl + pr - dw * (kw - 1) - 1) // sw + 1
-
-    def window(xs: np.ndarray, i: int, j: int) -> np.ndarray:
-        return xs[:, :, i * dh : i * dh + sh * (oh - 1) + 1 : sh, j * dw : j * dw + sw * (ow - 1) + 1 : sw]
-
-    if group > 1 and cg == 1 and m == group:  # depthwise
-        out = np.zeros((n, m, oh, ow))
-        for i in range(kh):
-            for j in range(kw):
-                out += window(x, i, j) * w[:, 0, i, j][None, :, None, None]
-        return out
-
-    def im2col(xs: np.ndarray) -> np.ndarray:
-        if kh == kw == 1 and sh == sw == 1:
-            return xs.reshape(n, xs.shape[1], oh * ow)
-        cols = np.empty((n, xs.shape[1], kh, kw, oh, ow))
-        for i in range(kh):
-            for j in range(kw):
-                cols[:, :, i, j] = window(xs, i, j)
-        return cols.reshape(n, xs.shape[1] * kh * kw, oh * ow)
-
-    if group == 1 and not (kh == kw == 1 and sh == sw == 1):
-        # im2col a band of output rows at a time (~512 output positions): the column
-        # matrix stays in cache instead of one copy of the input per kernel tap in memory
-        rows = max(1, -(-512 // ow))
-        wm = w.reshape(m, -1)
-        out = np.empty((n, m, oh, ow))
-        cols = np.empty((n, c, kh, kw, min(rows, oh), ow))
-        for r0 in range(0, oh, rows):
-            r1 = min(oh, r0 + rows)
-            band = cols[..., : r1 - r0, :]
-            for i in range(kh):
-                for j in range(kw):
-                    top = r0 * sh + i * dh
-                    band[:, :, i, j] = x[
-                        :, :, top : top + sh * (r1 - r0 - 1) + 1 : sh, j * dw : j * dw + sw * (ow - 1) + 1 : sw
-                    ]
-            out[:, :, r0:r1] = np.matmul(wm, band.reshape(n, c * kh * kw, -1)).reshape(n, m, r1 - r0, ow)
-        return out
-    if group == 1:
-        out = np.matmul(w.reshape(m, -1), im2col(x))
-        return out.reshape(n, m, oh, ow)
-    mg = m // group
-    outs = [
-        np.matmul(w[g * mg : (g + 1) * mg].reshape(mg, -1), im2col(x[:, g * cg : (g + 1) * cg])) for g in range(group)
-    ]
-    return np.concatenate(outs, axis=1).reshape(n, m, oh, ow)
 
 
 def _attr(node: onnx.NodeProto, name: str, default: Any = None) -> Any:
@@ -299,15 +230,21 @@ class _SegmentProgram:
                 bias_int = bias_int[None, :, None, None]
 
         if op == "Conv":
-            strides = _attr(node, "strides", [1, 1])
-            pads = _attr(node, "pads", [0, 0, 0, 0])
-            dilations = _attr(node, "dilations", [1, 1])
-            group = _attr(node, "group", 1)
+            geometry = {
+                "strides": _attr(node, "strides", [1, 1]),
+                "pads": _attr(node, "pads", [0, 0, 0, 0]),
+                "dilations": _attr(node, "dilations", [1, 1]),
+                "group": _attr(node, "group", 1),
+            }
+            kernel = None
+            if operands[1][0] == "const":  # the weights prepared once: the kernel chosen, transformed
+                x_dtype = self.params.tensors.get(node.input[0], {}).get("dtype", nq.dtype)
+                kernel = PreparedConv(operands[1][1], **geometry, x_bound=-float(qrange(x_dtype)[0]))
 
             def run(env: dict[str, Any]) -> None:
                 x, s_x = value(env, 0)
                 w, s_w = value(env, 1)
-                acc = conv2d_int(x, w, strides=strides, pads=pads, dilations=dilations, group=group)
+                acc = kernel(x) if kernel is not None else conv2d_int(x, w, **geometry)
                 if bias_int is not None:
                     acc = acc + bias_int
                 mult = s_x * np.asarray(s_w, np.float64) / s_y

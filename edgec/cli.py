@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import json
 import math
+import os
 import signal
 import sys
 import warnings
@@ -370,10 +371,22 @@ _BUDGET_HELP = "Largest input or dataset file to read, GiB."
     "--save", type=click.Path(path_type=Path), help="Write the outputs to this .npz (its directory must exist)."
 )
 @click.option("--runs", type=click.IntRange(0), default=0, help="Also measure the host latency over this many runs.")
+@click.option(
+    "--threads",
+    type=click.IntRange(1),
+    default=None,
+    help="Threads of the x5 simulator on the host (sets EDGEC_THREADS) [default: the libraries' defaults].",
+)
 @click.option("--byte-budget", type=BYTE_BUDGET, default=DEFAULT_BYTE_BUDGET_GIB, show_default=True, help=_BUDGET_HELP)
 @click.pass_context
 def run(
-    ctx: click.Context, artifact: Path, inputs_file: Path | None, save: Path | None, runs: int, byte_budget: int
+    ctx: click.Context,
+    artifact: Path,
+    inputs_file: Path | None,
+    save: Path | None,
+    runs: int,
+    threads: int | None,
+    byte_budget: int,
 ) -> None:
     """Run a compiled ARTIFACT on its backend and summarise the outputs."""
     from edgec.artifact import load_artifact
@@ -382,6 +395,8 @@ def run(
 
     if save is not None:
         _check_save_path(save)
+    if threads is not None:
+        os.environ["EDGEC_THREADS"] = str(threads)
     art = load_artifact(artifact)
     exe = art.load_executable(ctx.obj["blocked"])
     shapes, dtypes = exe.input_shapes(), exe.input_dtypes()
@@ -404,7 +419,7 @@ def run(
     for name, value in result.outputs.items():
         table.add_row(name, str(list(value.shape)), str(value.dtype), *_summary(value))
     console.print(table)
-    execution = art.program.get("execution")
+    execution = getattr(exe, "execution", None) or art.program.get("execution")
     if execution:  # e.g. the x5 simulator: BPU segments in emulated integer arithmetic
         console.print(f"executed on the host: {execution}", highlight=False, soft_wrap=True)
     console.print(f"host time: {result.host_seconds * 1e3:.2f} ms")

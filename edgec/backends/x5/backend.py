@@ -43,6 +43,8 @@ from edgec.backends.x5.estimate import Estimate
 from edgec.backends.x5.hardware import load_hardware
 from edgec.backends.x5.ops import X5OperatorSupport
 from edgec.backends.x5.report_md import blocks_table, cpu_nodes_table, decisions_text, time_table, top_layers_table
+from edgec.backends.x5.segments import OrtRunner
+from edgec.backends.x5.threads import THREADS_ENV, requested_threads, set_blas_threads
 from edgec.backends.x5.trace import write_trace
 from edgec.errors import BackendError, OptionError
 from edgec.pipeline import Diagnostic, PassContext, PipelineResult
@@ -74,6 +76,9 @@ class X5Executable:
 
         self.artifact = artifact
         self.program = SegmentedProgram.from_artifact(artifact)
+        requested = requested_threads()
+        self.threads = set_blas_threads(requested)  # what the integer kernels use (None: unknown BLAS)
+        self.program.default_runner = OrtRunner(threads=requested)
         self.runner = None
         if artifact.has_file("quantization"):
             from edgec.artifact_schema import QUANTIZATION
@@ -82,6 +87,7 @@ class X5Executable:
 
             data = artifact.read_json("quantization", "quantization.json", QUANTIZATION)
             self.runner = {"bpu": IntegerRunner(QuantParams.from_json(data["params"]))}
+        self._prepare()
         declared = self._segment_input_shapes()
         self._shapes = {k: list(v) for k, v in artifact.program.get("inputs", declared).items()}
         differ = {k: v for k, v in self._shapes.items() if k in declared and declared[k] != v}
@@ -94,6 +100,26 @@ class X5Executable:
         self.output_names = list(self.program.output_names)
         latency_ms = artifact.program.get("predicted_latency_ms")
         self.predicted_latency_s = float(latency_ms) / 1e3 if latency_ms is not None else None
+
+    def _prepare(self) -> None:
+        """Weights and sessions made at load, so the first run costs what later runs cost."""
+        try:
+            if self.runner is not None:
+                self.runner["bpu"].prepare([s for s in self.program.segments if s.unit == "bpu"])
+        except KeyError as error:
+            raise BackendError(
+                f"{self.artifact.path}: quantization.json does not match the segments (no value {error})"
+            ) from None
+        for segment in self.program.segments:
+            if self.runner is None or segment.unit != "bpu":
+                self.program.default_runner.session(segment)
+
+    @property
+    def execution(self) -> str:
+        """How the host runs the artifact, with the thread count (for ``edgec run``)."""
+        how = str(self.artifact.program.get("execution") or "segments in onnxruntime")
+        threads = f"{self.threads} thread(s)" if self.threads is not None else "the BLAS default threads"
+        return f"{how}; {threads} (set {THREADS_ENV} or edgec run --threads)"
 
     def input_shapes(self) -> dict[str, tuple[int, ...]]:
         return {k: tuple(v) for k, v in self._shapes.items()}
@@ -134,7 +160,10 @@ class X5Executable:
             ) from None
         elapsed = time.perf_counter() - start
         return RunResult(
-            outputs, elapsed, self.predicted_latency_s, {"segment_host_seconds": list(self.program.last_seconds)}
+            outputs,
+            elapsed,
+            self.predicted_latency_s,
+            {"segment_host_seconds": list(self.program.last_seconds), "threads": self.threads},
         )
 
 

@@ -43,7 +43,7 @@ from onnx import helper, numpy_helper
 from edgec.backends.x5.kernels import PreparedConv, conv2d_int
 from edgec.errors import BackendError
 from edgec.placement import PartitionResult
-from edgec.quant import NodeQuant, QuantParams, bias_scales, bias_values, qmax, qrange, quantize_weight
+from edgec.quant import NodeQuant, QuantParams, bias_scales, bias_values, qmax, qrange
 
 __all__ = ["IntegerRunner", "IntegerSimulator", "compare_to_oracle", "conv2d_int"]
 
@@ -65,6 +65,19 @@ def quantize_float(x: np.ndarray, scale: float, dtype: str) -> np.ndarray:
     lo, hi = qrange(dtype)
     q = np.rint(np.asarray(x, np.float32) / np.float32(scale))
     return np.clip(q, lo, hi, out=q).astype(np.float64)
+
+
+def integer_weights(w: np.ndarray, scales: Sequence[float], axis: int | None, dtype: str) -> np.ndarray:
+    """``edgec.quant.quantize_weight``'s integers, as float64 in one pass of in-place steps."""
+    limit = float(qmax(dtype))
+    s = np.asarray(scales, np.float64)
+    if axis is not None:
+        shape = [1] * np.ndim(w)
+        shape[axis] = -1
+        s = s.reshape(shape)
+    q = np.asarray(w, np.float64) / s
+    np.rint(q, out=q)
+    return np.clip(q, -limit, limit, out=q)
 
 
 def _requantize(acc: np.ndarray, multiplier: np.ndarray | float, dtype: str, relu: bool) -> np.ndarray:
@@ -92,19 +105,26 @@ class _NodeSession:
         self.feeds: list[str] = []
 
     def _build(self, values: Mapping[str, np.ndarray]) -> None:
+        self._make({n: (helper.np_dtype_to_tensor_dtype(v.dtype), list(v.shape)) for n, v in values.items()})
+
+    def prepare(self, elem_types: Mapping[str, int]) -> None:
+        """Build the session before the first run, from the element types of the values it reads."""
+        reads = [n for n in self.node.input if n and n not in self.constants]
+        if self.session is None and all(n in elem_types for n in reads):
+            self._make({n: (elem_types[n], None) for n in reads})
+
+    def _make(self, types: Mapping[str, tuple[int, list[int] | None]]) -> None:
         from edgec import ir as eir
 
         inputs, inits = [], []
         seen: set[str] = set()
+        self.feeds = []
         for name in self.node.input:
             if not name or name in seen:
                 continue
             seen.add(name)
-            if name in values:
-                v = values[name]
-                inputs.append(
-                    helper.make_tensor_value_info(name, helper.np_dtype_to_tensor_dtype(v.dtype), list(v.shape))
-                )
+            if name in types:
+                inputs.append(helper.make_tensor_value_info(name, *types[name]))
                 self.feeds.append(name)
             else:
                 inits.append(numpy_helper.from_array(np.asarray(self.constants[name]), name))
@@ -141,6 +161,7 @@ class _SegmentProgram:
         graph = proto.graph
         self.constants: dict[str, np.ndarray] = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
         self.steps: list[_Step] = []
+        self.sessions: list[_NodeSession] = []
         for node in graph.node:
             if node.op_type == "Constant" and node.output:
                 self.constants[node.output[0]] = _constant_value(node)
@@ -197,13 +218,11 @@ class _SegmentProgram:
                 operands.append(None)
                 continue
             if nq.weight is not None and nq.weight["input"] == i:
-                w = quantize_weight(self.constants[name], nq.weight["scales"], nq.weight["axis"], nq.dtype).astype(
-                    np.float64
-                )
+                w = integer_weights(self.constants[name], nq.weight["scales"], nq.weight["axis"], nq.dtype)
                 operands.append(("const", w, np.asarray(nq.weight["scales"], np.float64), nq.weight["axis"]))
             elif str(i) in nq.consts:
                 s = nq.consts[str(i)]
-                qc = quantize_weight(self.constants[name], [s], None, nq.dtype).astype(np.float64)
+                qc = integer_weights(self.constants[name], [s], None, nq.dtype)
                 operands.append(("const", qc, np.asarray([s]), None))
             elif nq.bias is not None and "node" not in nq.bias and i == nq.bias["input"]:
                 operands.append(("bias", name))
@@ -314,6 +333,8 @@ class _SegmentProgram:
         op = node.op_type
         data = node.input[0]
         session = _NodeSession(node, self.proto, self.constants)
+        if op not in _SIMPLE_MOVES:
+            self.sessions.append(session)
         outs = [o for o in node.output if o]
 
         def other(env: dict[str, Any], name: str) -> np.ndarray:
@@ -336,6 +357,7 @@ class _SegmentProgram:
 
     def _float_step(self, node: onnx.NodeProto, nq: NodeQuant | None) -> Callable[[dict[str, Any]], None]:
         session = _NodeSession(node, self.proto, self.constants)
+        self.sessions.append(session)
         outs = [o for o in node.output if o]
         requant = set(nq.outputs) if nq is not None else set()
 
@@ -349,6 +371,31 @@ class _SegmentProgram:
                     env[name] = r
 
         return run
+
+    def prepare_sessions(self) -> None:
+        """Build the onnxruntime sessions of the float and passthrough nodes now (not on the first run)."""
+        if not self.sessions:
+            return
+        source = self.proto.graph
+        graph = helper.make_graph(  # the initializers as typed inputs: no weight data to copy
+            list(source.node),
+            source.name,
+            [*source.input, *(helper.make_tensor_value_info(t.name, t.data_type, t.dims) for t in source.initializer)],
+            list(source.output),
+        )
+        model = helper.make_model(graph, opset_imports=list(self.proto.opset_import), ir_version=self.proto.ir_version)
+        model.functions.extend(self.proto.functions)
+        try:
+            graph = onnx.shape_inference.infer_shapes(model, strict_mode=False).graph
+        except Exception:  # best effort: sessions whose input types stay unknown are built on first use
+            pass
+        types = {
+            v.name: v.type.tensor_type.elem_type
+            for v in [*graph.input, *graph.value_info, *graph.output]
+            if v.type.HasField("tensor_type") and v.type.tensor_type.elem_type
+        }
+        for session in self.sessions:
+            session.prepare(types)
 
     # ---------------------------------------------------------------- run
 
@@ -423,6 +470,12 @@ class IntegerRunner:
         if key not in self._programs:
             self._programs[key] = (segment.proto, _SegmentProgram(segment.proto, self.params))
         return self._programs[key][1]
+
+    def prepare(self, segments: Sequence[Any]) -> None:
+        """Everything a run needs, made now: integer weights (and their transforms) and node sessions,
+        so the first run costs what later runs cost."""
+        for segment in segments:
+            self.program(segment).prepare_sessions()
 
     def __call__(self, segment: Any, feeds: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         return self.program(segment).run(feeds, segment.output_names)

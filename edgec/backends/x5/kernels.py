@@ -62,7 +62,7 @@ class PreparedConv:
             # [kh, kw, group, mg, cg]: one batched product per tap
             self.w_taps = np.ascontiguousarray(self.w.reshape(self.group, mg, cg, kh, kw).transpose(3, 4, 0, 1, 2))
         elif (kh, kw) == (3, 3) and self.strides == (1, 1) and self.dilations == (1, 1) and cg >= 16:
-            u = np.einsum("pi,mcij,qj->pqmc", _G2, self.w, _G2).reshape(16, m, cg)
+            u = _filter_transform(self.w).reshape(16, m, cg)
             bound = 9 * 4 * x_bound * float(np.abs(u).sum(axis=2).max(initial=0.0))
             if bound < EXACT_LIMIT:
                 self.kind = "winograd"
@@ -140,6 +140,21 @@ class PreparedConv:
                     ]
             out[:, :, r0:r1] = np.matmul(self.w_matrix, band.reshape(n, c * kh * kw, -1)).reshape(n, m, r1 - r0, ow)
         return out
+
+
+def _g2(parts: Sequence[np.ndarray]) -> list[np.ndarray]:
+    """``2G`` applied along one kernel axis: rows (2, 0, 0), (1, 1, 1), (1, -1, 1), (0, 0, 2)."""
+    a, b, c = parts
+    return [2 * a, a + b + c, a - b + c, 2 * c]
+
+
+def _filter_transform(w: np.ndarray) -> np.ndarray:
+    """``(2G) g (2G)^T`` of every 3x3 filter of ``w`` [m, c, 3, 3], as [4, 4, m, c]."""
+    u = np.empty((4, 4, *w.shape[:2]))
+    for q, col in enumerate(_g2([w[:, :, :, j] for j in range(3)])):  # along the kernel's width: [m, c, 3]
+        for p, value in enumerate(_g2([col[:, :, i] for i in range(3)])):
+            u[p, q] = value
+    return u
 
 
 def _winograd(x: np.ndarray, u: np.ndarray, pads: Sequence[int]) -> np.ndarray:

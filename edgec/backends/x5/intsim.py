@@ -40,7 +40,7 @@ import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
-from edgec.backends.x5.kernels import PreparedConv, conv2d_int
+from edgec.backends.x5.kernels import PreparedConv, conv2d_int, matmul_int
 from edgec.errors import BackendError
 from edgec.placement import PartitionResult
 from edgec.quant import NodeQuant, QuantParams, bias_scales, bias_values, qmax, qrange
@@ -283,10 +283,7 @@ class _SegmentProgram:
                     a = a.T
                 if trans_b:
                     b = b.T
-                if b.ndim == 2 and a.ndim > 2:  # one BLAS call for every row
-                    acc = np.matmul(a.reshape(-1, a.shape[-1]), b).reshape(*a.shape[:-1], b.shape[-1])
-                else:
-                    acc = np.matmul(a, b)
+                acc = matmul_int(a, b)
                 if bias_int is not None:
                     acc = acc + bias_int
                 s_b = np.asarray(s_b, np.float64)

@@ -12,12 +12,18 @@ when the weights are prepared) so the results are the exact integer results:
   transformed input is at most ``4 |x|max``, the products summed over channels at most
   ``4 |x|max * sum_c |U|`` (``U`` the transformed filter, at most ``9 |w|max`` each), the
   output transform adds 9 of those; the kernel is used where that is below 2^53 (int16 x
-  int16: any channel count up to ~700 in the worst case, far more with real weights);
+  int16: up to ~25,000 input channels even when every weight is at the limit);
 * **depthwise**: a sum of shifted products (no column matrix);
 * **grouped**: per kernel tap one batched matrix product over the groups, accumulated (the
   column matrix never holds more than one copy of the input);
 * **general** (strided, dilated, other kernel sizes): im2col over bands of ~512 output
   positions and one matrix product per band, so the column matrix stays in cache.
+
+Matrix products (Gemm, MatMul, attention's batched MatMuls) are float64 BLAS products
+(:func:`matmul_int`). On a CPU without int8 dot-product instructions (AVX2 only) float64 is
+the fastest exact product: four int8 products on 8-bit halves cost more than one float64
+product there (onnxruntime's exact u8 x u8 kernel runs at about the float32 rate; its u8 x s8
+kernel saturates 16-bit pair sums, so is not exact for full-range halves).
 """
 
 from __future__ import annotations
@@ -26,7 +32,7 @@ from collections.abc import Sequence
 
 import numpy as np
 
-__all__ = ["EXACT_LIMIT", "PreparedConv", "conv2d_int"]
+__all__ = ["EXACT_LIMIT", "PreparedConv", "conv2d_int", "matmul_int"]
 
 EXACT_LIMIT = 2.0**53  # integers below this are exact in float64
 _G2 = np.array([[2, 0, 0], [1, 1, 1], [1, -1, 1], [0, 0, 2]], np.float64)  # 2x Winograd's G for F(2, 3)
@@ -211,3 +217,12 @@ def conv2d_int(
     x = np.asarray(x, np.float64)
     bound = max(float(np.abs(x).max(initial=0.0)), 1.0)
     return PreparedConv(w, strides=strides, pads=pads, dilations=dilations, group=group, x_bound=bound)(x)
+
+
+def matmul_int(a: np.ndarray, b: np.ndarray) -> np.ndarray:
+    """``a @ b`` (numpy broadcasting) of float64 integer tensors, exact for reductions shorter than
+    2^23 int16 x int16 terms. A 2D ``b`` (a weight) takes every row of ``a`` in one product;
+    stacked operands (attention) are one BLAS product per matrix, no copies beyond numpy's."""
+    if b.ndim == 2 and a.ndim > 2:
+        return np.matmul(a.reshape(-1, a.shape[-1]), b).reshape(*a.shape[:-1], b.shape[-1])
+    return np.matmul(a, b)

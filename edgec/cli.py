@@ -371,12 +371,7 @@ _BUDGET_HELP = "Largest input or dataset file to read, GiB."
     "--save", type=click.Path(path_type=Path), help="Write the outputs to this .npz (its directory must exist)."
 )
 @click.option("--runs", type=click.IntRange(0), default=0, help="Also measure the host latency over this many runs.")
-@click.option(
-    "--threads",
-    type=click.IntRange(1),
-    default=None,
-    help="Threads of the x5 simulator on the host (sets EDGEC_THREADS) [default: the libraries' defaults].",
-)
+@click.option("--threads", type=click.IntRange(1), help="x5 simulator threads (sets EDGEC_THREADS) [default: all].")
 @click.option("--byte-budget", type=BYTE_BUDGET, default=DEFAULT_BYTE_BUDGET_GIB, show_default=True, help=_BUDGET_HELP)
 @click.pass_context
 def run(

@@ -164,44 +164,52 @@ def _filter_transform(w: np.ndarray) -> np.ndarray:
 
 
 def _winograd(x: np.ndarray, u: np.ndarray, pads: Sequence[int]) -> np.ndarray:
-    """F(2x2, 3x3) on ``x`` [n, c, h, w] with the transformed filter ``u`` [16, m, c] (4x scaled)."""
+    """F(2x2, 3x3) on ``x`` [n, c, h, w] with the transformed filter ``u`` [16, m, c] (4x scaled),
+    a band of tile rows at a time (~512 tiles: the transformed band stays in cache)."""
     n, c, h, wd = x.shape
     m = u.shape[1]
     pt, pl, pb, pr = pads
     oh, ow = h + pt + pb - 2, wd + pl + pr - 2
     th, tw = -(-oh // 2), -(-ow // 2)
-    # channels first ([c, n, h, w]): the transformed input is then [16, c, tiles] as is
+    # channels first ([c, n, h, w]): a transformed band is then [16, c, tiles] as is
     xp = np.zeros((c, n, 2 * th + 2, 2 * tw + 2))
     xp[:, :, pt : pt + h, pl : pl + wd] = x.transpose(1, 0, 2, 3)
-    e = [xp[..., j : j + 2 * tw : 2] for j in range(4)]
-    cols = np.empty((4, c, n, 2 * th + 2, tw))  # B^T along the width
-    np.subtract(e[0], e[2], out=cols[0])
-    np.add(e[1], e[2], out=cols[1])
-    np.subtract(e[2], e[1], out=cols[2])
-    np.subtract(e[1], e[3], out=cols[3])
-    v = np.empty((4, 4, c, n, th, tw))  # [row, column] of the tile
-    d = [cols[:, :, :, j : j + 2 * th : 2] for j in range(4)]
-    np.subtract(d[0], d[2], out=v[0])
-    np.add(d[1], d[2], out=v[1])
-    np.subtract(d[2], d[1], out=v[2])
-    np.subtract(d[1], d[3], out=v[3])
-    prod = np.matmul(u, v.reshape(16, c, -1)).reshape(4, 4, m, n, th, tw)
-    t = np.empty((2, 4, m, n, th, tw))  # A^T along the rows
-    np.add(prod[0], prod[1], out=t[0])
-    t[0] += prod[2]
-    np.subtract(prod[1], prod[2], out=t[1])
-    t[1] -= prod[3]
-    out = np.empty((n, m, th, 2, tw, 2))
-    for a in range(2):
-        y = out[:, :, :, a, :, 0].transpose(1, 0, 2, 3)  # A^T along the columns
-        np.add(t[a, 0], t[a, 1], out=y)
-        y += t[a, 2]
-        y = out[:, :, :, a, :, 1].transpose(1, 0, 2, 3)
-        np.subtract(t[a, 1], t[a, 2], out=y)
-        y -= t[a, 3]
-    out = out.reshape(n, m, 2 * th, 2 * tw)[:, :, :oh, :ow]
+    out = np.empty((m, n, th, 2, tw, 2))
+    rows = max(1, -(-512 // (n * tw)))
+    cols = np.empty((4, c, n, 2 * rows + 2, tw))
+    v = np.empty((4, 4, c, n, rows, tw))  # [row, column] of the tile
+    t = np.empty((2, 4, m, n, rows, tw))
+    for r0 in range(0, th, rows):
+        nb = min(rows, th - r0)
+        band = xp[:, :, 2 * r0 : 2 * r0 + 2 * nb + 2]
+        e = [band[..., j : j + 2 * tw : 2] for j in range(4)]
+        cb = cols[:, :, :, : 2 * nb + 2]  # B^T along the width
+        np.subtract(e[0], e[2], out=cb[0])
+        np.add(e[1], e[2], out=cb[1])
+        np.subtract(e[2], e[1], out=cb[2])
+        np.subtract(e[1], e[3], out=cb[3])
+        vb = v[:, :, :, :, :nb] if nb < rows else v
+        d = [cb[:, :, :, j : j + 2 * nb : 2] for j in range(4)]  # B^T along the height
+        np.subtract(d[0], d[2], out=vb[0])
+        np.add(d[1], d[2], out=vb[1])
+        np.subtract(d[2], d[1], out=vb[2])
+        np.subtract(d[1], d[3], out=vb[3])
+        vm = vb.reshape(16, c, -1) if nb == rows else np.ascontiguousarray(vb).reshape(16, c, -1)
+        prod = np.matmul(u, vm).reshape(4, 4, m, n, nb, tw)
+        tb = t[:, :, :, :, :nb]  # A^T along the height
+        np.add(prod[0], prod[1], out=tb[0])
+        tb[0] += prod[2]
+        np.subtract(prod[1], prod[2], out=tb[1])
+        tb[1] -= prod[3]
+        for a in range(2):  # A^T along the width
+            y = out[:, :, r0 : r0 + nb, a, :, 0]
+            np.add(tb[a, 0], tb[a, 1], out=y)
+            y += tb[a, 2]
+            y = out[:, :, r0 : r0 + nb, a, :, 1]
+            np.subtract(tb[a, 1], tb[a, 2], out=y)
+            y -= tb[a, 3]
     out *= 0.25  # the filter transform used 2G: exactly 4x the convolution
-    return out
+    return out.reshape(m, n, 2 * th, 2 * tw).transpose(1, 0, 2, 3)[:, :, :oh, :ow]
 
 
 def conv2d_int(

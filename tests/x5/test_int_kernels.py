@@ -40,7 +40,7 @@ def operands(rng, x_shape, w_shape, extreme):
 
 CONVS = {  # name: (x shape, w shape, strides, pads, dilations, group, kernel)
     "3x3 padded (Winograd)": ((2, 32, 9, 11), (24, 32, 3, 3), (1, 1), (1, 0, 1, 2), (1, 1), 1, "winograd"),
-    "3x3 many channels (Winograd)": ((1, 256, 5, 6), (8, 256, 3, 3), (1, 1), (1, 1, 1, 1), (1, 1), 1, "winograd"),
+    "3x3 many channels (Winograd)": ((1, 256, 12, 12), (8, 256, 3, 3), (1, 1), (1, 1, 1, 1), (1, 1), 1, "winograd"),
     "depthwise": ((1, 16, 8, 8), (16, 1, 3, 3), (1, 1), (1, 1, 1, 1), (1, 1), 16, "depthwise"),
     "depthwise strided": ((1, 8, 9, 9), (8, 1, 5, 5), (2, 2), (2, 2, 2, 2), (1, 1), 8, "depthwise"),
     "grouped strided": ((1, 16, 8, 8), (32, 4, 3, 3), (2, 1), (1, 1, 0, 0), (1, 1), 4, "grouped"),
@@ -50,6 +50,15 @@ CONVS = {  # name: (x shape, w shape, strides, pads, dilations, group, kernel)
     "1x1": ((1, 16, 6, 6), (8, 16, 1, 1), (1, 1), (0, 0, 0, 0), (1, 1), 1, "general"),
     "1x1 stride 2": ((2, 16, 6, 6), (8, 16, 1, 1), (2, 2), (0, 0, 0, 0), (1, 1), 1, "general"),
     "3x3 few channels": ((1, 3, 10, 10), (4, 3, 3, 3), (1, 1), (1, 1, 1, 1), (1, 1), 1, "general"),
+    "3x3 on a small map (Winograd's weights, im2col)": (
+        (1, 32, 5, 5),
+        (8, 32, 3, 3),
+        (1, 1),
+        (1, 1, 1, 1),
+        (1, 1),
+        1,
+        "winograd",
+    ),
 }
 
 

@@ -13,8 +13,9 @@ of a BPU segment as :mod:`edgec.quant` planned it (``QuantParams``):
   Gemm's own, or the constant of an Add the plan folded in) added in the accumulator,
   an optional fused Relu, then requantization: multiply by
   ``s_in * s_w[c] / s_out`` (float64), round half to even, saturate to the type.
-  Conv is an im2col + BLAS float64 matrix product over bands of output rows (depthwise:
-  a sum of shifted products);
+  The kernels (:mod:`edgec.backends.x5.kernels`: Winograd F(2x2, 3x3), depthwise and
+  grouped convolutions without a column-matrix blow-up, banded im2col, BLAS matrix products)
+  are exact by a bound checked when the weights are prepared;
 * ``passthrough`` nodes move integers unchanged (their scale is the input's); they run
   on the integer values (exact in float32 up to 2^24);
 * ``float`` nodes (Softmax, LayerNormalization, Sigmoid, Div, average pooling, ...) are
@@ -25,6 +26,10 @@ of a BPU segment as :mod:`edgec.quant` planned it (``QuantParams``):
 The QDQ model (``quantized.onnx``) computes the same thing with float32 accumulation,
 so the two agree to within one output step on all but a few elements (where float32
 rounding crosses a rounding boundary); ``tests/quant`` checks it per model.
+
+A segment's program is made once (:meth:`IntegerRunner.prepare`, which the x5 executable
+calls at load): integer weights, the kernels' prepared weights and the onnxruntime sessions
+of single nodes, so a freshly loaded executable's first run costs what later runs cost.
 
 :class:`IntegerSimulator` runs a whole model this way (through its partition's segments,
 or as one BPU segment when no partition ran).
@@ -41,6 +46,7 @@ import onnx
 from onnx import helper, numpy_helper
 
 from edgec.backends.x5.kernels import PreparedConv, conv2d_int, matmul_int
+from edgec.backends.x5.threads import requested_threads, set_blas_threads
 from edgec.errors import BackendError
 from edgec.placement import PartitionResult
 from edgec.quant import NodeQuant, QuantParams, bias_scales, bias_values, qmax, qrange
@@ -503,6 +509,7 @@ class IntegerSimulator:
             self.program = SegmentedProgram(model, partition)
         self.runner = IntegerRunner(params)
         self.params = params
+        self.threads = set_blas_threads(requested_threads())  # EDGEC_THREADS, else the BLAS default
 
     @property
     def input_names(self) -> list[str]:

@@ -35,6 +35,7 @@ import numpy as np
 __all__ = ["EXACT_LIMIT", "PreparedConv", "conv2d_int", "matmul_int"]
 
 EXACT_LIMIT = 2.0**53  # integers below this are exact in float64
+WINOGRAD_MIN_TILES = 32  # below (7x7 maps), reading its 16/9 as many weights costs more than it saves
 _G2 = np.array([[2, 0, 0], [1, 1, 1], [1, -1, 1], [0, 0, 2]], np.float64)  # 2x Winograd's G for F(2, 3)
 
 
@@ -73,12 +74,12 @@ class PreparedConv:
             if bound < EXACT_LIMIT:
                 self.kind = "winograd"
                 self.u = np.ascontiguousarray(u)
-        elif (kh, kw) != (1, 1) or self.strides != (1, 1):
+        if self.kind in ("general", "winograd") and ((kh, kw) != (1, 1) or self.strides != (1, 1)):
             self.w_matrix = self.w.reshape(m, -1)
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         x = np.asarray(x, np.float64)
-        if self.kind == "winograd":
+        if self.kind == "winograd" and _tiles(x, self.pads) >= WINOGRAD_MIN_TILES:
             return _winograd(x, self.u, self.pads)
         if any(self.pads):
             pt, pl, pb, pr = self.pads
@@ -87,7 +88,7 @@ class PreparedConv:
             return self._depthwise(x)
         if self.kind == "grouped":
             return self._grouped(x)
-        return self._general(x)
+        return self._general(x)  # also Winograd's layers on small maps (its weights: 16/9 as many to read)
 
     # ------------------------------------------------------------------ kernels on the padded input
 
@@ -146,6 +147,13 @@ class PreparedConv:
                     ]
             out[:, :, r0:r1] = np.matmul(self.w_matrix, band.reshape(n, c * kh * kw, -1)).reshape(n, m, r1 - r0, ow)
         return out
+
+
+def _tiles(x: np.ndarray, pads: Sequence[int]) -> int:
+    """The 2x2 output tiles of a 3x3, stride-1 convolution of ``x``."""
+    n, _, h, wd = x.shape
+    pt, pl, pb, pr = pads
+    return n * -(-(h + pt + pb - 2) // 2) * -(-(wd + pl + pr - 2) // 2)
 
 
 def _g2(parts: Sequence[np.ndarray]) -> list[np.ndarray]:

@@ -81,7 +81,7 @@ def measure(artifact: Path, model_path: str, threads: int | None, fresh: int, wa
         ort_warm.append(timed(lambda: session.run(None, feeds)))
     median = statistics.median
     return {
-        "threads": {"simulator": exe.threads, "onnxruntime": threads or "default"},
+        "threads": {"simulator": getattr(exe, "threads", None), "onnxruntime": threads or "default"},
         "simulator": {"load_s": median(loads), "first_s": median(firsts), "warm_s": median(sim_warm)},
         "onnxruntime_float": {"session_s": session_s, "first_s": ort_first, "warm_s": median(ort_warm)},
         "warm_ratio": median(s / o for s, o in zip(sim_warm, ort_warm)),

@@ -242,3 +242,23 @@ def test_act_isu_speedup_is_at_least_4x(act_reports):
     reports, _ = act_reports
     ratio = reports["without_isu"]["latency_ms"] / reports["with_isu"]["latency_ms"]
     assert ratio >= 4, ratio
+
+
+def test_run_states_and_sets_the_threads(mixed_path, tmp_path, capsys, monkeypatch):
+    """`edgec run --threads N` runs the simulator on N threads and says so; the executable states it."""
+    from edgec.backends.x5.threads import blas_threads, set_blas_threads
+    from edgec.cli import main
+
+    art = compile_mixed(mixed_path, tmp_path)
+    monkeypatch.delenv("EDGEC_THREADS", raising=False)
+    try:
+        with pytest.raises(SystemExit) as exit_info:
+            main(["run", str(art.path), "--threads", "1"])
+        out = capsys.readouterr().out
+        assert exit_info.value.code in (0, None)
+        if blas_threads() is not None:  # numpy's BLAS is OpenBLAS: the count is read back
+            assert "1 thread(s)" in " ".join(out.split())
+            assert load_artifact(art.path).load_executable().threads == 1
+    finally:
+        monkeypatch.delenv("EDGEC_THREADS", raising=False)
+        set_blas_threads(None)

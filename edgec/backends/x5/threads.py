@@ -17,7 +17,7 @@ from functools import cache
 
 from edgec.errors import OptionError
 
-__all__ = ["THREADS_ENV", "blas_threads", "requested_threads", "set_blas_threads"]
+__all__ = ["THREADS_ENV", "blas_threads", "default_blas_threads", "requested_threads", "set_blas_threads"]
 
 THREADS_ENV = "EDGEC_THREADS"
 
@@ -66,9 +66,17 @@ def blas_threads() -> int | None:
     return int(getattr(lib, pattern % "get")())
 
 
+@cache
+def default_blas_threads() -> int | None:
+    """The BLAS's own thread count, read before edgec first sets it."""
+    return blas_threads()
+
+
 def set_blas_threads(count: int | None) -> int | None:
-    """Set numpy's BLAS to ``count`` threads (None: leave it); return the count in use."""
+    """Set numpy's BLAS to ``count`` threads (None: its default); return the count in use."""
     found = _openblas()
+    default = default_blas_threads()
+    count = default if count is None else count
     if count is not None and found is not None:
         lib, pattern = found
         getattr(lib, pattern % "set")(ctypes.c_int(int(count)))

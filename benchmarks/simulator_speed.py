@@ -10,8 +10,9 @@ the libraries' defaults (the simulator's BLAS and onnxruntime's intra-op pool):
 * ``first``: a freshly loaded executable's first run (``--fresh`` fresh loads; the load is
   timed apart, as ``load_s``), and onnxruntime's first run after its session is made;
 * ``warm``: ``--warm`` runs of each, interleaved (simulator, onnxruntime, simulator, ...) so
-  both see the same machine; ``warm_ratio`` is the median of the per-pair ratios, the
-  figure to read on a shared, noisy machine.
+  both see the same machine; ``warm_ratio`` is the median of the per-pair ratios of wall
+  time, ``warm_cpu_ratio`` the same of the process's CPU time (at 1 thread the figure a
+  shared, busy machine distorts least).
 
 Prints JSON (medians in seconds; the load average says how busy the machine was).
 """
@@ -46,9 +47,12 @@ def artifact_for(name: str, directory: Path) -> Path:
     return out
 
 
-def timed(fn) -> float:
-    start = time.perf_counter()
+def timed(fn, cpu: list[float] | None = None) -> float:
+    """Wall seconds of ``fn()``; its CPU seconds (all the process's threads) appended to ``cpu``."""
+    start, cpu_start = time.perf_counter(), time.process_time()
     fn()
+    if cpu is not None:
+        cpu.append(time.process_time() - cpu_start)
     return time.perf_counter() - start
 
 
@@ -75,16 +79,19 @@ def measure(artifact: Path, model_path: str, threads: int | None, fresh: int, wa
     session_s = time.perf_counter() - start
     feeds = {i.name: inputs[i.name] for i in session.get_inputs()}
     ort_first = timed(lambda: session.run(None, feeds))
-    sim_warm, ort_warm = [], []
+    sim_warm, ort_warm, sim_cpu, ort_cpu = [], [], [], []
     for _ in range(warm):
-        sim_warm.append(timed(lambda: exe.run(inputs)))
-        ort_warm.append(timed(lambda: session.run(None, feeds)))
+        sim_warm.append(timed(lambda: exe.run(inputs), sim_cpu))
+        ort_warm.append(timed(lambda: session.run(None, feeds), ort_cpu))
     median = statistics.median
     return {
         "threads": {"simulator": getattr(exe, "threads", None), "onnxruntime": threads or "default"},
         "simulator": {"load_s": median(loads), "first_s": median(firsts), "warm_s": median(sim_warm)},
         "onnxruntime_float": {"session_s": session_s, "first_s": ort_first, "warm_s": median(ort_warm)},
         "warm_ratio": median(s / o for s, o in zip(sim_warm, ort_warm)),
+        # CPU seconds: at 1 thread the figure a busy machine inflates least (spinning pools inflate it)
+        "warm_cpu_s": {"simulator": median(sim_cpu), "onnxruntime_float": median(ort_cpu)},
+        "warm_cpu_ratio": median(s / o for s, o in zip(sim_cpu, ort_cpu)),
         "first_over_warm": median(firsts) / median(sim_warm),
         "load_average": os.getloadavg()[0],
     }

@@ -13,8 +13,9 @@ of a BPU segment as :mod:`edgec.quant` planned it (``QuantParams``):
   Gemm's own, or the constant of an Add the plan folded in) added in the accumulator,
   an optional fused Relu, then requantization: multiply by
   ``s_in * s_w[c] / s_out`` (float64), round half to even, saturate to the type.
-  Conv is an im2col + BLAS float64 matrix product over bands of output rows (depthwise:
-  a sum of shifted products);
+  The kernels (:mod:`edgec.backends.x5.kernels`: Winograd F(2x2, 3x3), depthwise and
+  grouped convolutions without a column-matrix blow-up, banded im2col, BLAS matrix products)
+  are exact by a bound checked when the weights are prepared;
 * ``passthrough`` nodes move integers unchanged (their scale is the input's); they run
   on the integer values (exact in float32 up to 2^24);
 * ``float`` nodes (Softmax, LayerNormalization, Sigmoid, Div, average pooling, ...) are
@@ -25,6 +26,10 @@ of a BPU segment as :mod:`edgec.quant` planned it (``QuantParams``):
 The QDQ model (``quantized.onnx``) computes the same thing with float32 accumulation,
 so the two agree to within one output step on all but a few elements (where float32
 rounding crosses a rounding boundary); ``tests/quant`` checks it per model.
+
+A segment's program is made once (:meth:`IntegerRunner.prepare`, which the x5 executable
+calls at load): integer weights, the kernels' prepared weights and the onnxruntime sessions
+of single nodes, so a freshly loaded executable's first run costs what later runs cost.
 
 :class:`IntegerSimulator` runs a whole model this way (through its partition's segments,
 or as one BPU segment when no partition ran).
@@ -40,9 +45,11 @@ import numpy as np
 import onnx
 from onnx import helper, numpy_helper
 
+from edgec.backends.x5.kernels import PreparedConv, conv2d_int, matmul_int
+from edgec.backends.x5.threads import requested_threads, set_blas_threads
 from edgec.errors import BackendError
 from edgec.placement import PartitionResult
-from edgec.quant import NodeQuant, QuantParams, bias_scales, bias_values, qmax, qrange, quantize_weight
+from edgec.quant import NodeQuant, QuantParams, bias_scales, bias_values, qmax, qrange
 
 __all__ = ["IntegerRunner", "IntegerSimulator", "compare_to_oracle", "conv2d_int"]
 
@@ -66,6 +73,19 @@ def quantize_float(x: np.ndarray, scale: float, dtype: str) -> np.ndarray:
     return np.clip(q, lo, hi, out=q).astype(np.float64)
 
 
+def integer_weights(w: np.ndarray, scales: Sequence[float], axis: int | None, dtype: str) -> np.ndarray:
+    """``edgec.quant.quantize_weight``'s integers, as float64 in one pass of in-place steps."""
+    limit = float(qmax(dtype))
+    s = np.asarray(scales, np.float64)
+    if axis is not None:
+        shape = [1] * np.ndim(w)
+        shape[axis] = -1
+        s = s.reshape(shape)
+    q = np.asarray(w, np.float64) / s
+    np.rint(q, out=q)
+    return np.clip(q, -limit, limit, out=q)
+
+
 def _requantize(acc: np.ndarray, multiplier: np.ndarray | float, dtype: str, relu: bool) -> np.ndarray:
     acc *= multiplier
     np.rint(acc, out=acc)
@@ -73,76 +93,6 @@ def _requantize(acc: np.ndarray, multiplier: np.ndarray | float, dtype: str, rel
         np.maximum(acc, 0.0, out=acc)
     lo, hi = qrange(dtype)
     return np.clip(acc, lo, hi, out=acc)
-
-
-# --------------------------------------------------------------------------- kernels
-
-
-def conv2d_int(
-    x: np.ndarray,
-    w: np.ndarray,
-    *,
-    strides: Sequence[int] = (1, 1),
-    pads: Sequence[int] = (0, 0, 0, 0),
-    dilations: Sequence[int] = (1, 1),
-    group: int = 1,
-) -> np.ndarray:
-    """2D convolution of float64 integer tensors, exact (im2col + float64 GEMM)."""
-    n, c, h, wd = x.shape
-    m, cg, kh, kw = w.shape
-    pt, pl, pb, pr = pads
-    sh, sw = strides
-    dh, dw = dilations
-    if any(pads):
-        x = np.pad(x, ((0, 0), (0, 0), (pt, pb), (pl, pr)))
-    oh = (h + pt + pb - dh * (kh - 1) - 1) // sh + 1
-    ow = (wd + pl + pr - dw * (kw - 1) - 1) // sw + 1
-
-    def window(xs: np.ndarray, i: int, j: int) -> np.ndarray:
-        return xs[:, :, i * dh : i * dh + sh * (oh - 1) + 1 : sh, j * dw : j * dw + sw * (ow - 1) + 1 : sw]
-
-    if group > 1 and cg == 1 and m == group:  # depthwise
-        out = np.zeros((n, m, oh, ow))
-        for i in range(kh):
-            for j in range(kw):
-                out += window(x, i, j) * w[:, 0, i, j][None, :, None, None]
-        return out
-
-    def im2col(xs: np.ndarray) -> np.ndarray:
-        if kh == kw == 1 and sh == sw == 1:
-            return xs.reshape(n, xs.shape[1], oh * ow)
-        cols = np.empty((n, xs.shape[1], kh, kw, oh, ow))
-        for i in range(kh):
-            for j in range(kw):
-                cols[:, :, i, j] = window(xs, i, j)
-        return cols.reshape(n, xs.shape[1] * kh * kw, oh * ow)
-
-    if group == 1 and not (kh == kw == 1 and sh == sw == 1):
-        # im2col a band of output rows at a time (~512 output positions): the column
-        # matrix stays in cache instead of one copy of the input per kernel tap in memory
-        rows = max(1, -(-512 // ow))
-        wm = w.reshape(m, -1)
-        out = np.empty((n, m, oh, ow))
-        cols = np.empty((n, c, kh, kw, min(rows, oh), ow))
-        for r0 in range(0, oh, rows):
-            r1 = min(oh, r0 + rows)
-            band = cols[..., : r1 - r0, :]
-            for i in range(kh):
-                for j in range(kw):
-                    top = r0 * sh + i * dh
-                    band[:, :, i, j] = x[
-                        :, :, top : top + sh * (r1 - r0 - 1) + 1 : sh, j * dw : j * dw + sw * (ow - 1) + 1 : sw
-                    ]
-            out[:, :, r0:r1] = np.matmul(wm, band.reshape(n, c * kh * kw, -1)).reshape(n, m, r1 - r0, ow)
-        return out
-    if group == 1:
-        out = np.matmul(w.reshape(m, -1), im2col(x))
-        return out.reshape(n, m, oh, ow)
-    mg = m // group
-    outs = [
-        np.matmul(w[g * mg : (g + 1) * mg].reshape(mg, -1), im2col(x[:, g * cg : (g + 1) * cg])) for g in range(group)
-    ]
-    return np.concatenate(outs, axis=1).reshape(n, m, oh, ow)
 
 
 def _attr(node: onnx.NodeProto, name: str, default: Any = None) -> Any:
@@ -161,19 +111,26 @@ class _NodeSession:
         self.feeds: list[str] = []
 
     def _build(self, values: Mapping[str, np.ndarray]) -> None:
+        self._make({n: (helper.np_dtype_to_tensor_dtype(v.dtype), list(v.shape)) for n, v in values.items()})
+
+    def prepare(self, elem_types: Mapping[str, int]) -> None:
+        """Build the session before the first run, from the element types of the values it reads."""
+        reads = [n for n in self.node.input if n and n not in self.constants]
+        if self.session is None and all(n in elem_types for n in reads):
+            self._make({n: (elem_types[n], None) for n in reads})
+
+    def _make(self, types: Mapping[str, tuple[int, list[int] | None]]) -> None:
         from edgec import ir as eir
 
         inputs, inits = [], []
         seen: set[str] = set()
+        self.feeds = []
         for name in self.node.input:
             if not name or name in seen:
                 continue
             seen.add(name)
-            if name in values:
-                v = values[name]
-                inputs.append(
-                    helper.make_tensor_value_info(name, helper.np_dtype_to_tensor_dtype(v.dtype), list(v.shape))
-                )
+            if name in types:
+                inputs.append(helper.make_tensor_value_info(name, *types[name]))
                 self.feeds.append(name)
             else:
                 inits.append(numpy_helper.from_array(np.asarray(self.constants[name]), name))
@@ -210,6 +167,7 @@ class _SegmentProgram:
         graph = proto.graph
         self.constants: dict[str, np.ndarray] = {t.name: numpy_helper.to_array(t) for t in graph.initializer}
         self.steps: list[_Step] = []
+        self.sessions: list[_NodeSession] = []
         for node in graph.node:
             if node.op_type == "Constant" and node.output:
                 self.constants[node.output[0]] = _constant_value(node)
@@ -266,13 +224,11 @@ class _SegmentProgram:
                 operands.append(None)
                 continue
             if nq.weight is not None and nq.weight["input"] == i:
-                w = quantize_weight(self.constants[name], nq.weight["scales"], nq.weight["axis"], nq.dtype).astype(
-                    np.float64
-                )
+                w = integer_weights(self.constants[name], nq.weight["scales"], nq.weight["axis"], nq.dtype)
                 operands.append(("const", w, np.asarray(nq.weight["scales"], np.float64), nq.weight["axis"]))
             elif str(i) in nq.consts:
                 s = nq.consts[str(i)]
-                qc = quantize_weight(self.constants[name], [s], None, nq.dtype).astype(np.float64)
+                qc = integer_weights(self.constants[name], [s], None, nq.dtype)
                 operands.append(("const", qc, np.asarray([s]), None))
             elif nq.bias is not None and "node" not in nq.bias and i == nq.bias["input"]:
                 operands.append(("bias", name))
@@ -299,15 +255,21 @@ class _SegmentProgram:
                 bias_int = bias_int[None, :, None, None]
 
         if op == "Conv":
-            strides = _attr(node, "strides", [1, 1])
-            pads = _attr(node, "pads", [0, 0, 0, 0])
-            dilations = _attr(node, "dilations", [1, 1])
-            group = _attr(node, "group", 1)
+            geometry = {
+                "strides": _attr(node, "strides", [1, 1]),
+                "pads": _attr(node, "pads", [0, 0, 0, 0]),
+                "dilations": _attr(node, "dilations", [1, 1]),
+                "group": _attr(node, "group", 1),
+            }
+            kernel = None
+            if operands[1][0] == "const":  # the weights prepared once: the kernel chosen, transformed
+                x_dtype = self.params.tensors.get(node.input[0], {}).get("dtype", nq.dtype)
+                kernel = PreparedConv(operands[1][1], **geometry, x_bound=-float(qrange(x_dtype)[0]))
 
             def run(env: dict[str, Any]) -> None:
                 x, s_x = value(env, 0)
                 w, s_w = value(env, 1)
-                acc = conv2d_int(x, w, strides=strides, pads=pads, dilations=dilations, group=group)
+                acc = kernel(x) if kernel is not None else conv2d_int(x, w, **geometry)
                 if bias_int is not None:
                     acc = acc + bias_int
                 mult = s_x * np.asarray(s_w, np.float64) / s_y
@@ -327,10 +289,7 @@ class _SegmentProgram:
                     a = a.T
                 if trans_b:
                     b = b.T
-                if b.ndim == 2 and a.ndim > 2:  # one BLAS call for every row
-                    acc = np.matmul(a.reshape(-1, a.shape[-1]), b).reshape(*a.shape[:-1], b.shape[-1])
-                else:
-                    acc = np.matmul(a, b)
+                acc = matmul_int(a, b)
                 if bias_int is not None:
                     acc = acc + bias_int
                 s_b = np.asarray(s_b, np.float64)
@@ -377,6 +336,8 @@ class _SegmentProgram:
         op = node.op_type
         data = node.input[0]
         session = _NodeSession(node, self.proto, self.constants)
+        if op not in _SIMPLE_MOVES:
+            self.sessions.append(session)
         outs = [o for o in node.output if o]
 
         def other(env: dict[str, Any], name: str) -> np.ndarray:
@@ -399,6 +360,7 @@ class _SegmentProgram:
 
     def _float_step(self, node: onnx.NodeProto, nq: NodeQuant | None) -> Callable[[dict[str, Any]], None]:
         session = _NodeSession(node, self.proto, self.constants)
+        self.sessions.append(session)
         outs = [o for o in node.output if o]
         requant = set(nq.outputs) if nq is not None else set()
 
@@ -412,6 +374,31 @@ class _SegmentProgram:
                     env[name] = r
 
         return run
+
+    def prepare_sessions(self) -> None:
+        """Build the onnxruntime sessions of the float and passthrough nodes now (not on the first run)."""
+        if not self.sessions:
+            return
+        source = self.proto.graph
+        graph = helper.make_graph(  # the initializers as typed inputs: no weight data to copy
+            list(source.node),
+            source.name,
+            [*source.input, *(helper.make_tensor_value_info(t.name, t.data_type, t.dims) for t in source.initializer)],
+            list(source.output),
+        )
+        model = helper.make_model(graph, opset_imports=list(self.proto.opset_import), ir_version=self.proto.ir_version)
+        model.functions.extend(self.proto.functions)
+        try:
+            graph = onnx.shape_inference.infer_shapes(model, strict_mode=False).graph
+        except Exception:  # best effort: sessions whose input types stay unknown are built on first use
+            pass
+        types = {
+            v.name: v.type.tensor_type.elem_type
+            for v in [*graph.input, *graph.value_info, *graph.output]
+            if v.type.HasField("tensor_type") and v.type.tensor_type.elem_type
+        }
+        for session in self.sessions:
+            session.prepare(types)
 
     # ---------------------------------------------------------------- run
 
@@ -487,6 +474,12 @@ class IntegerRunner:
             self._programs[key] = (segment.proto, _SegmentProgram(segment.proto, self.params))
         return self._programs[key][1]
 
+    def prepare(self, segments: Sequence[Any]) -> None:
+        """Everything a run needs, made now: integer weights (and their transforms) and node sessions,
+        so the first run costs what later runs cost."""
+        for segment in segments:
+            self.program(segment).prepare_sessions()
+
     def __call__(self, segment: Any, feeds: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
         return self.program(segment).run(feeds, segment.output_names)
 
@@ -516,6 +509,7 @@ class IntegerSimulator:
             self.program = SegmentedProgram(model, partition)
         self.runner = IntegerRunner(params)
         self.params = params
+        self.threads = set_blas_threads(requested_threads())  # EDGEC_THREADS, else the BLAS default
 
     @property
     def input_names(self) -> list[str]:

@@ -401,9 +401,12 @@ class _SegmentProgram:
         session = _NodeSession(node, self.proto, self.constants)
         outs = [o for o in node.output if o]
         requant = set(nq.outputs) if nq is not None else set()
+        data = set(nq.inputs) if nq is not None else set()  # read quantized, even when they arrive in float
 
         def run(env: dict[str, Any]) -> None:
-            values = {n: self._f(env, n) for n in node.input if n and n in env}
+            values = {
+                n: self._q(env, n).dequantize() if n in data else self._f(env, n) for n in node.input if n and n in env
+            }
             for name, r in zip(outs, session(values), strict=True):
                 if name in requant:
                     s, d = self._out(name)
@@ -579,3 +582,27 @@ def per_node_match(
                 steps = np.abs(v.q - np.rint(values[dq[name]].astype(np.float64) / v.scale))
                 counts[name] = (int(np.sum(steps <= 1.0 + 1e-6)), int(steps.size))
     return counts
+
+
+def integer_values(
+    proto: onnx.ModelProto,
+    params: QuantParams,
+    inputs: Mapping[str, np.ndarray],
+    given: Mapping[str, np.ndarray] | None = None,
+) -> dict[str, np.ndarray]:
+    """The simulator's integers of every tensor a quantized node makes, running ``proto``
+    as one BPU segment. With ``given`` (tensor -> integers, e.g. another implementation's)
+    each node reads those for its inputs instead of its own: each node checked on its own."""
+    program = _SegmentProgram(proto, params)
+    env: dict[Any, Any] = dict(inputs)
+    values: dict[str, np.ndarray] = {}
+    for step in program.steps:
+        for name in step.node.input if given else ():
+            if name in given and name in params.tensors:
+                env[name] = _Q(np.asarray(given[name], np.float64), float(params.tensors[name]["scale"]))
+        step.run(env)
+        planned = params.nodes.get(step.node.name)
+        for name in dict.fromkeys([*step.node.output, *(planned.outputs if planned else [])]):
+            if isinstance(env.get(name), _Q):
+                values[name] = env[name].q
+    return values

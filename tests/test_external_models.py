@@ -174,6 +174,24 @@ def test_tiny_variant_accuracy(tiny_rows, name):
     assert r["checks"]["vs_no_isu"] is None and r["checks"]["latency"] is None
 
 
+@pytest.mark.parametrize("name", list(TINY))
+def test_tiny_variant_simulator_equals_the_integer_reference(cache, tiny_rows, name):
+    """The artifact's integer simulation equals the exact integer reference bit for bit: every
+    output, and every tensor a quantized node makes (each on its own values, end to end)."""
+    import edgec
+    from edgec.artifact_schema import QUANTIZATION
+    from edgec.backends.x5.intref import compare_exact, program_node_equality, reference_executable
+    from edgec.quant import QuantParams
+
+    artifact = edgec.load(cache / "artifacts" / f"{name}.dynamo")
+    x = external_models.samples(cache / f"{name}.dynamo.onnx", TINY[name], 1, seed=3)[0]
+    got, ref = artifact.load_executable().run(x).outputs, reference_executable(artifact).run(x).outputs
+    assert all(m["equal"] == 1.0 for m in compare_exact(got, ref).values())
+    params = QuantParams.from_json(artifact.read_json("quantization", "quantization.json", QUANTIZATION)["params"])
+    counts = program_node_equality(artifact.load_executable().program, params, x, feed_reference=False)
+    assert len(counts) > 10 and all(equal == total for equal, total in counts.values())
+
+
 def test_cpu_ops_come_with_reasons(tiny_rows):
     for r in tiny_rows.values():
         assert set(r.get("cpu_reasons", {})) == set(r["cpu_ops"])

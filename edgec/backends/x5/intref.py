@@ -486,18 +486,34 @@ def node_equality(
     proto: onnx.ModelProto, params: QuantParams, inputs: Mapping[str, np.ndarray], *, feed_reference: bool = True
 ) -> dict[str, tuple[int, int]]:
     """Per tensor a quantized node makes, in graph order: (elements where the simulator's
-    integers equal the reference's, elements). With ``feed_reference`` each simulator
-    node reads the reference's integers (each node checked on its own); without, the
-    simulator runs on its own values (end to end, every tensor along the way)."""
+    integers equal the reference's, elements); ``proto`` run as one BPU segment. With
+    ``feed_reference`` each simulator node reads the reference's integers (each node
+    checked on its own); without, the simulator runs on its own values (end to end, every
+    tensor along the way)."""
+    reference = IntegerReference(proto, params)
+    return program_node_equality(reference.program, params, inputs, feed_reference=feed_reference)
+
+
+def program_node_equality(
+    program: Any, params: QuantParams, inputs: Mapping[str, np.ndarray], *, feed_reference: bool = True
+) -> dict[str, tuple[int, int]]:
+    """:func:`node_equality` over each BPU segment of a ``SegmentedProgram`` (an artifact's:
+    ``X5Executable.program``); every segment is fed the reference's values."""
     from edgec.backends.x5.intsim import integer_values
 
-    reference = IntegerReference(proto, params, expose=True)
-    reference.run(inputs)
-    ref = reference.integers
-    sim = integer_values(proto, params, inputs, given=ref if feed_reference else None)
-    counts = {}
-    for name, r in ref.items():
-        s = sim.get(name)
-        equal = int(np.sum(np.asarray(s, np.float64) == r)) if s is not None and np.shape(s) == r.shape else 0
-        counts[name] = (equal, int(r.size))
+    runner = ReferenceRunner(params, expose=True)
+    counts: dict[str, tuple[int, int]] = {}
+
+    def check(segment: Any, feeds: Mapping[str, np.ndarray]) -> dict[str, np.ndarray]:
+        runner.integers = {}
+        outputs = runner(segment, feeds)
+        ref = runner.integers
+        sim = integer_values(segment.proto, params, feeds, given=ref if feed_reference else None)
+        for name, r in ref.items():
+            s = sim.get(name)
+            equal = int(np.sum(np.asarray(s, np.float64) == r)) if s is not None and np.shape(s) == r.shape else 0
+            counts[name] = (equal, int(r.size))
+        return outputs
+
+    program.run(inputs, runner={"bpu": check})
     return counts

@@ -13,7 +13,7 @@ import onnx
 import pytest
 from onnx import TensorProto, helper
 from quant_models import as_ir, conv_model, mlp_model, samples
-from test_oracle import CASES, _model, _samples
+from test_oracle import CASES, Case, _model, _samples
 
 from edgec import ir as eir
 from edgec.backends.x5.intref import IntegerReference, compare_exact, node_equality
@@ -106,6 +106,24 @@ def test_every_op_kind_equals_the_reference(case, dtype):
     )
     assert "op" in result.params.nodes
     _assert_equal(model, result.params, _samples(case, 3, seed=5), case.id)
+
+
+@pytest.mark.parametrize(
+    "case",
+    [
+        Case("GlobalAveragePool", inputs=((1, 2048, 7, 7),)),
+        Case("AveragePool", {"kernel_shape": [3, 3], "pads": [1, 1, 1, 1]}, inputs=((1, 64, 28, 28),)),
+    ],
+    ids=lambda c: c.op,
+)
+def test_pooling_over_many_channels_equals_the_reference(case):
+    """Many channels: onnxruntime's optimizer would run its NCHWc pooling kernels here, which sum
+    in another order; the simulator's float nodes run the plain kernel, as the reference does."""
+    model = _model(case)
+    result = quantize_model(
+        as_ir(model), _samples(case, 4, seed=0), QuantizeOptions(progress=False, accuracy_samples=0)
+    )
+    _assert_equal(model, result.params, _samples(case, 2, seed=5), case.op)
 
 
 @pytest.mark.parametrize("op", ["Tanh", "Softmax", "LayerNormalization"])

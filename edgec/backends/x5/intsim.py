@@ -182,7 +182,9 @@ class _NodeSession:
         model = helper.make_model(graph, opset_imports=list(self.proto.opset_import), ir_version=self.proto.ir_version)
         model.functions.extend(self.proto.functions)
         label = f"node '{self.node.name}' ({self.node.op_type})"
-        self.session = eir.session(model, threads=1, label=label, error=BackendError)
+        # no graph optimizations: at its higher levels onnxruntime swaps in NCHWc kernels
+        # (GlobalAveragePool, AveragePool, ...) that sum in another order than the oracle's
+        self.session = eir.session(model, threads=1, optimize=False, label=label, error=BackendError)
 
     def __call__(self, values: Mapping[str, np.ndarray]) -> list[np.ndarray]:
         if self.session is None:

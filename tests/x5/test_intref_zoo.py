@@ -12,12 +12,13 @@ from edgec.backends.x5.intref import compare_exact, program_node_equality, refer
 from edgec.compiler import compile_model
 from edgec.quant import QuantParams
 
+_ACT = dict(hidden=32, heads=2, ff_dim=64, enc_layers=1, chunk_size=5, vae_enc_layers=1)
 SMALL = {
-    "act": dict(image_height=64, image_width=64, hidden=64, heads=4, ff_dim=128, enc_layers=2, chunk_size=10),
-    "act_2cam": dict(image_height=48, image_width=64, hidden=64, heads=4, ff_dim=128, enc_layers=1, chunk_size=10),
-    "resnet18": dict(image_size=32, num_classes=10),
-    "mobilenetv2": dict(image_size=32, num_classes=10, width_mult=0.5),
-    "efficientnet_b2": dict(image_size=32, num_classes=10),
+    "act": dict(image_height=64, image_width=64, **_ACT),
+    "act_2cam": dict(image_height=64, image_width=64, **_ACT),
+    "resnet18": dict(image_size=64, num_classes=10),
+    "mobilenetv2": dict(image_size=64, num_classes=10, width_mult=0.5),
+    "efficientnet_b2": dict(image_size=64, num_classes=10),
     "yolov8n": dict(image_size=64, nc=4),
     "unet1d": {},
     "mlp_policy": {},

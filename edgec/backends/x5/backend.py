@@ -13,9 +13,10 @@ it with :mod:`edgec.backends.x5.cost` and writes the artifact:
 - ``report.json`` / ``report.md`` (written by the compiler from the returned report).
 
 With the ``quantize`` pass in the pipeline (the default) the artifact also has
-``quantized.onnx`` (the QDQ model onnxruntime runs: the oracle) and ``quantization.json``
-(the scales), and BPU segments run in emulated integer arithmetic
-(:mod:`edgec.backends.x5.intsim`). Without it they run in float, costed in ``x5.dtype``.
+``quantized.onnx`` (the QDQ model onnxruntime runs: a portable float32 approximation) and
+``quantization.json`` (the scales), and BPU segments run in emulated integer arithmetic
+(:mod:`edgec.backends.x5.intsim`; :mod:`edgec.backends.x5.intref` is its exact reference,
+``reference_executable(artifact)``). Without it they run in float, costed in ``x5.dtype``.
 
 The target's options (:class:`X5Options`: ``--set x5.dtype=int8`` or ``--dtype int8``,
 ``--set x5.hardware=FILE``) are decided once, when the backend is built: the partition's

@@ -35,7 +35,7 @@ where the simulator and the reference agree.
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -78,7 +78,9 @@ def _constant(node: onnx.NodeProto) -> np.ndarray | None:
 class _Translation:
     """One segment's model as its integer reference graph (built once)."""
 
-    def __init__(self, proto: onnx.ModelProto, params: QuantParams, shapes: Mapping[str, Sequence[int]]) -> None:
+    def __init__(
+        self, proto: onnx.ModelProto, params: QuantParams, shapes: Callable[[], Mapping[str, Sequence[Any]]]
+    ) -> None:
         self.params, self.w = params, GraphWriter()
         graph = proto.graph
         self.initializers = {t.name: t for t in graph.initializer}
@@ -88,7 +90,7 @@ class _Translation:
         self.ints: dict[str, tuple[str, float, str]] = {}  # tensor -> (int tensor, scale, dtype)
         self.produced: list[str] = []  # tensors nodes make in integers, in graph order
         self._parts: dict[str, list[Part]] = {}
-        self.shapes = shapes
+        self._shapes, self._known = shapes, None  # shape inference, run only if a length is needed
         self.ops = {n.name: n.op_type for n in graph.node}
         self.inputs = [i for i in graph.input if i.name not in self.initializers]
         self.floats.update(i.name for i in self.inputs)
@@ -263,7 +265,9 @@ class _Translation:
         if a[0] == "const":
             shape = list(a[1].shape)
         else:
-            shape = list(self.shapes.get(a[1]) or [])
+            if self._known is None:
+                self._known = self._shapes()
+            shape = list(self._known.get(a[1]) or [])
         k = shape[0 if transposed else -1] if shape else None
         if not isinstance(k, int) or k <= 0:
             raise BackendError(f"node '{node.name}' ({node.op_type}): the reduction length is unknown")
@@ -355,7 +359,7 @@ class _SegmentReference:
     def __init__(self, proto: onnx.ModelProto, params: QuantParams, feeds: Mapping[str, np.ndarray], **kw: Any):
         from edgec import ir as eir
 
-        self.translation = _Translation(proto, params, _shapes(proto, feeds))
+        self.translation = _Translation(proto, params, lambda: _shapes(proto, feeds))
         self.model = self.translation.model(proto, [o.name for o in proto.graph.output], kw["expose"])
         self.expose = kw["expose"]
         self.session = eir.session(

@@ -182,8 +182,7 @@ class _NodeSession:
         model = helper.make_model(graph, opset_imports=list(self.proto.opset_import), ir_version=self.proto.ir_version)
         model.functions.extend(self.proto.functions)
         label = f"node '{self.node.name}' ({self.node.op_type})"
-        # no graph optimizations: at its higher levels onnxruntime swaps in NCHWc kernels
-        # (GlobalAveragePool, AveragePool, ...) that sum in another order than the oracle's
+        # unoptimized: onnxruntime's NCHWc pooling kernels (its higher levels) sum in another order
         self.session = eir.session(model, threads=1, optimize=False, label=label, error=BackendError)
 
     def __call__(self, values: Mapping[str, np.ndarray]) -> list[np.ndarray]:
@@ -406,9 +405,7 @@ class _SegmentProgram:
         data = set(nq.inputs) if nq is not None else set()  # read quantized, even when they arrive in float
 
         def run(env: dict[str, Any]) -> None:
-            values = {
-                n: self._q(env, n).dequantize() if n in data else self._f(env, n) for n in node.input if n and n in env
-            }
+            values = {n: self._q(env, n).dequantize() if n in data else self._f(env, n) for n in node.input if n in env}
             for name, r in zip(outs, session(values), strict=True):
                 if name in requant:
                     s, d = self._out(name)
@@ -586,25 +583,17 @@ def per_node_match(
     return counts
 
 
-def integer_values(
-    proto: onnx.ModelProto,
-    params: QuantParams,
-    inputs: Mapping[str, np.ndarray],
-    given: Mapping[str, np.ndarray] | None = None,
-) -> dict[str, np.ndarray]:
-    """The simulator's integers of every tensor a quantized node makes, running ``proto``
-    as one BPU segment. With ``given`` (tensor -> integers, e.g. another implementation's)
-    each node reads those for its inputs instead of its own: each node checked on its own."""
-    program = _SegmentProgram(proto, params)
+def integer_values(proto: onnx.ModelProto, params: QuantParams, inputs: Mapping, given: Mapping | None = None) -> dict:
+    """The integers of every tensor a quantized node makes (``proto`` run as one BPU segment);
+    with ``given`` (tensor -> integers) each node reads those for its inputs instead of its own."""
     env: dict[Any, Any] = dict(inputs)
-    values: dict[str, np.ndarray] = {}
-    for step in program.steps:
-        for name in step.node.input if given else ():
-            if name in given and name in params.tensors:
-                env[name] = _Q(np.asarray(given[name], np.float64), float(params.tensors[name]["scale"]))
+    values = {}
+    for step in _SegmentProgram(proto, params).steps:
+        for name in [n for n in step.node.input if given and n in given and n in params.tensors]:
+            env[name] = _Q(np.asarray(given[name], np.float64), params.scale(name))
         step.run(env)
         planned = params.nodes.get(step.node.name)
-        for name in dict.fromkeys([*step.node.output, *(planned.outputs if planned else [])]):
+        for name in [*step.node.output, *(planned.outputs if planned else ())]:
             if isinstance(env.get(name), _Q):
                 values[name] = env[name].q
     return values

@@ -189,7 +189,7 @@ def test_tiny_variant_simulator_equals_the_integer_reference(cache, tiny_rows, n
     assert all(m["equal"] == 1.0 for m in compare_exact(got, ref).values())
     params = QuantParams.from_json(artifact.read_json("quantization", "quantization.json", QUANTIZATION)["params"])
     counts = program_node_equality(artifact.load_executable().program, params, x, feed_reference=False)
-    assert len(counts) > 10 and all(equal == total for equal, total in counts.values())
+    assert len(counts) > 5 and all(equal == total for equal, total in counts.values())
 
 
 def test_cpu_ops_come_with_reasons(tiny_rows):

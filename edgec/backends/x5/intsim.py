@@ -139,7 +139,8 @@ class _NodeSession:
         model = helper.make_model(graph, opset_imports=list(self.proto.opset_import), ir_version=self.proto.ir_version)
         model.functions.extend(self.proto.functions)
         label = f"node '{self.node.name}' ({self.node.op_type})"
-        self.session = eir.session(model, threads=1, label=label, error=BackendError)
+        # unoptimized: onnxruntime's NCHWc pooling kernels (its higher levels) sum in another order
+        self.session = eir.session(model, threads=1, optimize=False, label=label, error=BackendError)
 
     def __call__(self, values: Mapping[str, np.ndarray]) -> list[np.ndarray]:
         if self.session is None:
@@ -363,9 +364,10 @@ class _SegmentProgram:
         self.sessions.append(session)
         outs = [o for o in node.output if o]
         requant = set(nq.outputs) if nq is not None else set()
+        data = set(nq.inputs) if nq is not None else set()  # read quantized, even when they arrive in float
 
         def run(env: dict[str, Any]) -> None:
-            values = {n: self._f(env, n) for n in node.input if n and n in env}
+            values = {n: self._q(env, n).dequantize() if n in data else self._f(env, n) for n in node.input if n in env}
             for name, r in zip(outs, session(values), strict=True):
                 if name in requant:
                     s, d = self._out(name)
@@ -573,3 +575,19 @@ def per_node_match(
                 steps = np.abs(v.q - np.rint(values[dq[name]].astype(np.float64) / v.scale))
                 counts[name] = (int(np.sum(steps <= 1.0 + 1e-6)), int(steps.size))
     return counts
+
+
+def integer_values(proto: onnx.ModelProto, params: QuantParams, inputs: Mapping, given: Mapping | None = None) -> dict:
+    """The integers of every tensor a quantized node makes (``proto`` run as one BPU segment);
+    with ``given`` (tensor -> integers) each node reads those for its inputs instead of its own."""
+    env: dict[Any, Any] = dict(inputs)
+    values = {}
+    for step in _SegmentProgram(proto, params).steps:
+        for name in [n for n in step.node.input if given and n in given and n in params.tensors]:
+            env[name] = _Q(np.asarray(given[name], np.float64), params.scale(name))
+        step.run(env)
+        planned = params.nodes.get(step.node.name)
+        for name in [*step.node.output, *(planned.outputs if planned else ())]:
+            if isinstance(env.get(name), _Q):
+                values[name] = env[name].q
+    return values

@@ -30,7 +30,7 @@ from edgec.pipeline import (
     insert_passes,
 )
 from edgec.registry import Registry, default_registry
-from edgec.zoo.resolve import is_zoo, resolve_model, zoo_name
+from edgec.zoo.resolve import is_spec, resolve_model, spec_name
 
 Progress = Callable[[str], None]
 
@@ -143,9 +143,10 @@ def compile_model(
     if isinstance(model, ir.Model):
         name = model_name or model.graph.name or "model"
     else:
-        if is_zoo(model):
-            name = model_name or zoo_name(str(model))
-            model = resolve_model(model, progress)
+        if is_spec(model):
+            resolved = resolve_model(model, progress)
+            name = model_name or spec_name(str(model), resolved)
+            model = resolved
         else:
             name = model_name or Path(model).name
         protected.append(Path(model))

@@ -13,10 +13,21 @@ from pathlib import Path
 from edgec.errors import OptionError
 
 ZOO_PREFIX = "zoo:"
+LEROBOT_PREFIX = "lerobot:"  # a LeRobot checkpoint directory (edgec.frontends.lerobot)
 
 
 def is_zoo(spec: str | os.PathLike) -> bool:
     return isinstance(spec, str) and spec.startswith(ZOO_PREFIX)
+
+
+def is_spec(spec: str | os.PathLike) -> bool:
+    """``zoo:NAME`` or ``lerobot:PATH``: a model edgec exports itself before compiling."""
+    return is_zoo(spec) or (isinstance(spec, str) and spec.startswith(LEROBOT_PREFIX))
+
+
+def spec_name(spec: str, path: Path) -> str:
+    """The model's name for a spec resolved to ``path``: the zoo name, else the file's stem."""
+    return zoo_name(spec) if is_zoo(spec) else path.stem
 
 
 def zoo_name(spec: str) -> str:
@@ -29,7 +40,12 @@ def zoo_cache_dir() -> Path:
 
 
 def resolve_model(spec: str | os.PathLike, status: Callable[[str], None] | None = None) -> Path:
-    """A file path as given (it must exist), or ``zoo:NAME``: the cached export of a bundled model."""
+    """A file path as given (it must exist), ``zoo:NAME``: the cached export of a bundled model,
+    or ``lerobot:PATH``: the cached export of a LeRobot ACT checkpoint."""
+    if isinstance(spec, str) and spec.startswith(LEROBOT_PREFIX):
+        from edgec.frontends.lerobot.export import resolve_lerobot
+
+        return resolve_lerobot(spec, status)
     if not is_zoo(spec):
         path = Path(spec)
         if not path.exists():

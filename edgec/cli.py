@@ -19,6 +19,7 @@ import numpy as np
 from rich.console import Console
 from rich.table import Table
 
+from edgec.cli_lerobot import compile_deployment, export, is_deployment_spec
 from edgec.errors import EdgecError, OptionError
 from edgec.zoo.resolve import ZOO_PREFIX, resolve_model
 
@@ -188,7 +189,7 @@ def _options(settings: tuple[str, ...], target: str, dtype: str | None) -> dict[
     help="A pass option, or a target option (x5.dtype=int8).",
 )
 @click.option("--dtype", type=click.Choice(["int8", "int16"]), help="The target's quantization dtype (x5.dtype).")
-@click.option("--calib", help="Calibration data: FILE.npz, a directory of samples, or 'random'.")
+@click.option("--calib", help="Calibration data: FILE.npz, a sample directory, lerobot-dataset:DIR[:EPISODES], 'random'.")
 @INPUT_SHAPE
 @click.option("--run-on-cpu", multiple=True, metavar="NODE", help="Force a node onto the CPU (x5).")
 @click.option("--run-on-bpu", multiple=True, metavar="NODE", help="Force a node onto the BPU (x5).")
@@ -222,7 +223,7 @@ def compile(
     byte_budget: int,
     quiet: bool,
 ) -> None:
-    """Compile MODEL (an ONNX file, or zoo:NAME; default: the bundled ACT) into an artifact."""
+    """Compile MODEL (an ONNX file, zoo:NAME or lerobot:DIR; default: the bundled ACT) into an artifact."""
     from edgec.compiler import CalibrationWarning, compile_model
     from edgec.ir.shapes import parse_input_shapes
     from edgec.summary import summary_table
@@ -236,6 +237,9 @@ def compile(
     if dtype_override:
         options.setdefault("quantize", {})["dtype_override"] = ",".join(_split(dtype_override))
     pass_list = _split((passes,)) if passes else None
+    if is_deployment_spec(model):  # a Diffusion Policy: two artifacts and the loop
+        with _Status(not quiet) as status:
+            return compile_deployment(model, target, output, calib, options, status, byte_budget=byte_budget)
     with _Status(not quiet) as status, warnings.catch_warnings():
         warnings.simplefilter("always", CalibrationWarning)
         warnings.showwarning = _print_warning
@@ -553,6 +557,9 @@ def targets(ctx: click.Context) -> None:
             cls.description,
         )
     console.print(table)
+
+
+cli.add_command(export)
 
 
 def main(argv: list[str] | None = None) -> None:

@@ -6,7 +6,16 @@ from edgec.errors import EdgecError
 from edgec.pipeline import Diagnostic, Pass, PassContext, PassResult
 
 compile = compile_model  # noqa: A001 - the public name
-load = load_artifact
+
+
+def load(path):
+    """An artifact directory -> :class:`Artifact`; a deployment directory (a Diffusion Policy's
+    ``diffusion.json`` + parts) -> :class:`edgec.runtime.deployment.DiffusionDeployment`.
+    Either is a policy for ``edgec.runtime.ControlLoop`` (``as_policy``)."""
+    from edgec.runtime.deployment import is_deployment, load_deployment
+
+    return load_deployment(path) if is_deployment(path) else load_artifact(path)
+
 
 __all__ = [
     "Artifact",

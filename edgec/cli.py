@@ -189,7 +189,9 @@ def _options(settings: tuple[str, ...], target: str, dtype: str | None) -> dict[
     help="A pass option, or a target option (x5.dtype=int8).",
 )
 @click.option("--dtype", type=click.Choice(["int8", "int16"]), help="The target's quantization dtype (x5.dtype).")
-@click.option("--calib", help="Calibration data: FILE.npz, a sample directory, lerobot-dataset:DIR[:EPISODES], 'random'.")
+@click.option(
+    "--calib", help="Calibration data: FILE.npz, a sample directory, lerobot-dataset:DIR[:EPISODES], 'random'."
+)
 @INPUT_SHAPE
 @click.option("--run-on-cpu", multiple=True, metavar="NODE", help="Force a node onto the CPU (x5).")
 @click.option("--run-on-bpu", multiple=True, metavar="NODE", help="Force a node onto the BPU (x5).")

@@ -72,8 +72,15 @@ def compile_deployment(
         warnings.simplefilter("always", CalibrationWarning)
         warnings.showwarning = _print_warning
         info = compile_diffusion(
-            model, target, output, calibration=calib, options=options, progress=status, steps=steps,
-            scheduler=scheduler, **kwargs,
+            model,
+            target,
+            output,
+            calibration=calib,
+            options=options,
+            progress=status,
+            steps=steps,
+            scheduler=scheduler,
+            **kwargs,
         )
     latency = info["latency_ms"]
     console.print(

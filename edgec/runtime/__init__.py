@@ -4,13 +4,17 @@
     report = ControlLoop(policy, TEDA(m=0.01), VirtualClock(predict_s=0.103)).run(400)
 
 ``policy`` is any callable ``obs -> array[k, action_dim]``, an onnxruntime session or
-``.onnx`` path, a torch module, or an edgec Artifact; :func:`as_policy` picks the
+``.onnx`` path, a torch module, an edgec Artifact, a deployment (a Diffusion Policy:
+encoder + UNet artifacts and the denoising loop run here) or a LeRobot policy object; :func:`as_policy` picks the
 adapter (``CallablePolicy``, ``OnnxPolicy``, ``TorchPolicy``, ``ArtifactPolicy``), which
 can also be built directly. Every command the loop sends is a finite vector of the
 robot's length, and an exception that ends ``run`` is preceded by the safe action.
 """
 
 from .clocks import Constant, Normal, Predicted, Scripted, Uniform, VirtualClock, WallClock
+from .deployment import DiffusionChunkPolicy, DiffusionDeployment, load_deployment
+from .diffusion import DenoisingConfig, DenoisingLoop
+from .lerobot_policy import LeRobotPolicy
 from .loop import ControlLoop, LoopConfig, NullRobot, Robot
 from .metrics import Fault, LoopReport, smoothness
 from .policy import (
@@ -46,8 +50,13 @@ __all__ = [
     "Chunk",
     "Constant",
     "ControlLoop",
+    "DenoisingConfig",
+    "DenoisingLoop",
+    "DiffusionChunkPolicy",
+    "DiffusionDeployment",
     "ExpWeighted",
     "Fault",
+    "LeRobotPolicy",
     "Latest",
     "LoopConfig",
     "LoopReport",
@@ -72,5 +81,6 @@ __all__ = [
     "WallClock",
     "as_policy",
     "delay_from_rates",
+    "load_deployment",
     "smoothness",
 ]

@@ -21,7 +21,7 @@ import numpy as np
 
 from edgec.errors import RuntimeConfigError
 
-from .diffusion import DenoisingLoop, LoopConfig
+from .diffusion import DenoisingConfig, DenoisingLoop
 from .policy import Policy, PredictContext, Prediction, to_chunk
 
 DEPLOYMENT_FILE = "diffusion.json"
@@ -41,12 +41,14 @@ class DiffusionDeployment:
     path: Path
     encoder: Any  # edgec Artifact
     unet: Any
-    loop: LoopConfig
+    loop: DenoisingConfig
     loop_cpu_ms_per_step: float
     loop_cpu_ms_fixed: float
     info: dict[str, Any]
 
-    def policy(self, *, steps: int | None = None, scheduler: str | None = None, precision: str = "artifact", seed: int = 0):
+    def policy(
+        self, *, steps: int | None = None, scheduler: str | None = None, precision: str = "artifact", seed: int = 0
+    ):
         """The chunking policy: ``precision`` 'artifact' runs the compiled parts on their backend
         (int16 on the x5 simulator), 'float' their float graphs in onnxruntime."""
         return DiffusionChunkPolicy(self, steps=steps, scheduler=scheduler, precision=precision, seed=seed)
@@ -93,7 +95,7 @@ def load_deployment(path: str | os.PathLike) -> DiffusionDeployment:
         path,
         parts["encoder"],
         parts["unet"],
-        LoopConfig.from_dict(info.get("loop", {})),
+        DenoisingConfig.from_dict(info.get("loop", {})),
         float(cpu.get("per_step", 0.0)),
         float(cpu.get("fixed", 0.0)),
         info,

@@ -35,7 +35,7 @@ def timestep_embedding(t: int, dim: int) -> np.ndarray:
 
 
 @dataclass(frozen=True)
-class LoopConfig:
+class DenoisingConfig:
     """The scheduler and the chunk: what ``diffusion.json`` holds (see the LeRobot frontend)."""
 
     scheduler: str
@@ -52,7 +52,7 @@ class LoopConfig:
     action_stats: Mapping[str, Any]
 
     @classmethod
-    def from_dict(cls, data: Mapping[str, Any]) -> LoopConfig:
+    def from_dict(cls, data: Mapping[str, Any]) -> DenoisingConfig:
         try:
             config = cls(**{f: data[f] for f in cls.__dataclass_fields__})
         except KeyError as exc:
@@ -68,7 +68,9 @@ class LoopConfig:
         if scheduler not in SCHEDULERS:
             raise RuntimeConfigError(f"scheduler {scheduler!r} is not one of {', '.join(SCHEDULERS)}")
         if not isinstance(steps, int) or not 1 <= steps <= self.num_train_timesteps:
-            raise RuntimeConfigError(f"inference steps must be an integer in 1..{self.num_train_timesteps}, not {steps}")
+            raise RuntimeConfigError(
+                f"inference steps must be an integer in 1..{self.num_train_timesteps}, not {steps}"
+            )
         if self.prediction_type not in ("epsilon", "sample"):
             raise RuntimeConfigError(f"prediction type {self.prediction_type!r} is not supported (epsilon, sample)")
 
@@ -76,7 +78,7 @@ class LoopConfig:
 class DenoisingLoop:
     """``run(global_cond, unet)``: the action chunk [n_action_steps, action_dim], unnormalized."""
 
-    def __init__(self, config: LoopConfig) -> None:
+    def __init__(self, config: DenoisingConfig) -> None:
         self.config = config
         self.alphas = np.asarray(config.alphas_cumprod, dtype=np.float64)
 
@@ -130,7 +132,9 @@ class DenoisingLoop:
         if scheduler == "DDIM":
             return (alpha_prev**0.5 * x0 + (1 - alpha_prev) ** 0.5 * eps).astype(np.float32)
         beta_t = 1 - alpha_t / alpha_prev
-        mean = (alpha_prev**0.5 * beta_t / (1 - alpha_t)) * x0 + ((1 - beta_t) ** 0.5 * (1 - alpha_prev) / (1 - alpha_t)) * sample
+        mean = (alpha_prev**0.5 * beta_t / (1 - alpha_t)) * x0 + (
+            (1 - beta_t) ** 0.5 * (1 - alpha_prev) / (1 - alpha_t)
+        ) * sample
         if t > 0:
             variance = max((1 - alpha_prev) / (1 - alpha_t) * beta_t, 1e-20)
             mean = mean + variance**0.5 * np.asarray(noise(sample.shape), dtype=np.float32).reshape(sample.shape)

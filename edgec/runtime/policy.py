@@ -1,7 +1,9 @@
 """Policy adapters: anything that maps an observation to an action chunk ``[k, action_dim]``.
 
 :func:`as_policy` accepts a Python callable, an onnxruntime session or ``.onnx`` path,
-a torch module, an edgec Artifact (or its directory) or an Executable. Every adapter
+a torch module, an edgec Artifact (or its directory) or an Executable, a deployment (a
+Diffusion Policy's encoder + UNet, :mod:`edgec.runtime.deployment`), or a LeRobot policy
+object (:mod:`edgec.runtime.lerobot_policy`). Every adapter
 returns a :class:`Prediction` whose actions are checked (2-D after squeezing the batch,
 finite). Policies that take the previous chunk's leftover and the delay (RTC-style)
 receive them: a callable through keyword arguments ``leftover`` / ``delay``, an ONNX
@@ -232,10 +234,17 @@ def as_policy(obj: Any) -> Policy:
     """Wrap any supported policy object in an adapter (a Policy is returned as is)."""
     if isinstance(obj, Policy):
         return obj
+    from .deployment import DiffusionDeployment, is_deployment, load_deployment
+    from .lerobot_policy import LeRobotPolicy, is_lerobot_policy
+
+    if isinstance(obj, DiffusionDeployment):
+        return obj.policy()
     if isinstance(obj, (str, Path)):
         path = Path(obj)
         if path.suffix == ".onnx":
             return OnnxPolicy(path)
+        if path.is_dir() and is_deployment(path):
+            return load_deployment(path).policy()
         if path.is_dir():
             from edgec.artifact import load_artifact  # type: ignore[import-not-found]
 
@@ -247,6 +256,8 @@ def as_policy(obj: Any) -> Policy:
         return ArtifactPolicy(obj)
     if hasattr(obj, "get_inputs") and hasattr(obj, "run"):
         return OnnxPolicy(obj)
+    if is_lerobot_policy(obj):
+        return LeRobotPolicy(obj)
     torch = sys.modules.get("torch")  # a module instance means torch is imported
     if torch is not None and isinstance(obj, torch.nn.Module):
         return TorchPolicy(obj)
@@ -254,5 +265,5 @@ def as_policy(obj: Any) -> Policy:
         return CallablePolicy(obj)
     raise RuntimeConfigError(
         f"cannot use {type(obj).__name__} as a policy: give a callable obs -> [k, action_dim], "
-        f"an onnxruntime session or .onnx path, a torch module, or an edgec Artifact"
+        f"an onnxruntime session or .onnx path, a torch module, an edgec Artifact or deployment, or a LeRobot policy"
     )

@@ -98,4 +98,3 @@ def check_statistics(policy: Any, path: Path) -> None:
                 f"LeRobot checkpoint {path}: normalization statistic {stat} is not finite "
                 f"(the policy was saved without its dataset's statistics)"
             )
-

@@ -62,9 +62,7 @@ def check_deployment_output(output: Path) -> None:
         entries = {e.name for e in output.iterdir()}
         ours = {DIFFUSION_FILE, "encoder", "unet", ".encoder.edgec", ".unet.edgec"}
         if entries and (DIFFUSION_FILE not in entries or entries - ours):
-            raise OptionError(
-                f"output {output} exists and is not an edgec deployment; choose another -o or remove it"
-            )
+            raise OptionError(f"output {output} exists and is not an edgec deployment; choose another -o or remove it")
 
 
 def compile_diffusion(
@@ -82,7 +80,7 @@ def compile_diffusion(
     """Compile the encoder and the UNet step of ``spec``'s Diffusion Policy into ``output``;
     returns ``diffusion.json``'s content. ``steps``/``scheduler`` set the loop's defaults."""
     from edgec.compiler import CalibrationWarning, compile_model
-    from edgec.runtime.diffusion import LoopConfig
+    from edgec.runtime.diffusion import DenoisingConfig
 
     output = Path(output)
     check_deployment_output(output)
@@ -92,7 +90,7 @@ def compile_diffusion(
         loop["num_inference_steps"] = steps
     if scheduler is not None:
         loop["scheduler"] = scheduler
-    config = LoopConfig.from_dict(loop)
+    config = DenoisingConfig.from_dict(loop)
     output.mkdir(parents=True, exist_ok=True)
     if calibration is None:
         warnings.warn(
@@ -106,7 +104,12 @@ def compile_diffusion(
     with warnings.catch_warnings():
         warnings.simplefilter("ignore", CalibrationWarning)  # said once above for both parts
         encoder = compile_model(
-            exported.files["encoder"], target, output / "encoder", calibration=calibration, model_name="encoder", **common
+            exported.files["encoder"],
+            target,
+            output / "encoder",
+            calibration=calibration,
+            model_name="encoder",
+            **common,
         )
         if progress:
             progress("running the float denoising loop for the UNet's calibration samples")
@@ -125,7 +128,10 @@ def compile_diffusion(
         "exporter": exported.exporter,
         "loop": loop,
         "loop_cpu_ms": cpu,
-        "calibration": {"encoder": str(calibration) if isinstance(calibration, str) else "given", "unet": len(unet_samples)},
+        "calibration": {
+            "encoder": str(calibration) if isinstance(calibration, str) else "given",
+            "unet": len(unet_samples),
+        },
     }
     encoder_ms = float(encoder.program.get("predicted_latency_ms") or 0.0)
     unet_ms = float(unet.program.get("predicted_latency_ms") or 0.0)

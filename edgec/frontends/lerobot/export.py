@@ -99,7 +99,9 @@ def export_diffusion(policy: Any, directory: Path) -> Exported:
     directory.mkdir(parents=True, exist_ok=True)
     files = {"encoder": directory / "encoder.onnx", "unet": directory / "unet.onnx"}
     used = {
-        "encoder": export_onnx(dp.encoder_module(policy), dp.encoder_example(policy), [dp.ENCODER_OUTPUT], files["encoder"]),
+        "encoder": export_onnx(
+            dp.encoder_module(policy), dp.encoder_example(policy), [dp.ENCODER_OUTPUT], files["encoder"]
+        ),
         "unet": export_onnx(dp.unet_step_module(policy), dp.unet_example(policy), [dp.UNET_OUTPUT], files["unet"]),
     }
     loop = dp.loop_config(policy)

@@ -7,6 +7,8 @@ memory does not grow with their number.
 * a directory: every ``*.npz`` in it (sorted) is one sample keyed by input name; a
   sub-directory holding ``<input>.npy`` files is one sample; for a one-input model every
   ``*.npy`` is one sample;
+* ``"lerobot-dataset:DIR[:EPISODES[:SAMPLES]]"``: a LeRobot dataset on disk (states from its
+  parquet files, frames decoded from its videos; :mod:`edgec.frontends.lerobot.dataset`);
 * ``"random"``: ``random_samples`` deterministic N(0, 1) samples (timing-only compiles;
   accuracy is then unknown and not reported);
 * any Python iterable of ``{input name: array}`` dicts (a list, a generator, ...).
@@ -31,6 +33,7 @@ import onnx_ir as ir
 from edgec.errors import CalibrationError
 from edgec.ir.files import check_array_dtype, open_regular, read_arrays
 
+LEROBOT_DATASET = "lerobot-dataset:"
 # The largest calibration file (or .npz member) read whole.
 CALIBRATION_BYTE_BUDGET = 4 << 30
 
@@ -82,6 +85,10 @@ def calibration_samples(
     if isinstance(source, str) and source == "random":
         raw: Iterable[Mapping[str, Any]] = gaussian_samples(specs, random_samples, seed)
         label = "random"
+    elif isinstance(source, str) and source.startswith(LEROBOT_DATASET):
+        from edgec.frontends.lerobot.dataset import dataset_samples
+
+        raw, label = dataset_samples(source, specs), source
     elif isinstance(source, (str, os.PathLike)):
         path = Path(source)
         label = str(path)

@@ -97,3 +97,46 @@ def make_checkpoint(kind: str, directory: str | Path, **kwargs: Any) -> Path:
     directory = Path(directory)
     policy.save_pretrained(directory)
     return directory
+
+
+def make_dataset(
+    root: str | Path,
+    episodes: int = 3,
+    frames: int = 12,
+    image: tuple[int, int] = (48, 64),
+    state_dim: int = 2,
+    action_dim: int = 2,
+    cameras: tuple[str, ...] = ("top",),
+    fps: int = 10,
+    seed: int = 0,
+) -> Path:
+    """A dataset in LeRobot's format written by LeRobot (``LeRobotDataset.create``, videos
+    encoded as LeRobot encodes them): random states, actions and frames."""
+    require_lerobot()
+    import numpy as np
+    from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    features = {
+        "observation.state": {"dtype": "float32", "shape": (state_dim,), "names": None},
+        "action": {"dtype": "float32", "shape": (action_dim,), "names": None},
+    }
+    for camera in cameras:
+        features[f"observation.images.{camera}"] = {
+            "dtype": "video",
+            "shape": (*image, 3),
+            "names": ["height", "width", "channels"],
+        }
+    dataset = LeRobotDataset.create("local/edgec", fps=fps, root=Path(root), features=features, use_videos=True)
+    rng = np.random.default_rng(seed)
+    for _ in range(episodes):
+        for _ in range(frames):
+            frame = {
+                "observation.state": rng.standard_normal(state_dim).astype(np.float32),
+                "action": rng.standard_normal(action_dim).astype(np.float32),
+            }
+            for camera in cameras:  # smooth images: what a video codec keeps well
+                base = rng.random(3)[:, None, None] * np.linspace(0, 1, image[1])[None, None, :]
+                frame[f"observation.images.{camera}"] = (255 * np.broadcast_to(base, (3, *image))).astype(np.uint8).transpose(1, 2, 0)
+            dataset.add_frame(frame, task="random")
+        dataset.save_episode()
+    return Path(root)

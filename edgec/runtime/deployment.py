@@ -21,7 +21,7 @@ import numpy as np
 
 from edgec.errors import RuntimeConfigError
 
-from .diffusion import DenoisingConfig, DenoisingLoop
+from .diffusion import DenoisingConfig, DenoisingLoop, Noise
 from .policy import Policy, PredictContext, Prediction, to_chunk
 
 DEPLOYMENT_FILE = "diffusion.json"
@@ -46,12 +46,9 @@ class DiffusionDeployment:
     loop_cpu_ms_fixed: float
     info: dict[str, Any]
 
-    def policy(
-        self, *, steps: int | None = None, scheduler: str | None = None, precision: str = "artifact", seed: int = 0
-    ):
-        """The chunking policy: ``precision`` 'artifact' runs the compiled parts on their backend
-        (int16 on the x5 simulator), 'float' their float graphs in onnxruntime."""
-        return DiffusionChunkPolicy(self, steps=steps, scheduler=scheduler, precision=precision, seed=seed)
+    def policy(self, **options: Any) -> DiffusionChunkPolicy:
+        """The chunking policy (options: :class:`DiffusionChunkPolicy`'s)."""
+        return DiffusionChunkPolicy(self, **options)
 
     def latency_ms(self, steps: int | None = None) -> dict[str, float]:
         """The predicted board latency of one chunk, by part (ms)."""
@@ -133,6 +130,12 @@ class DiffusionChunkPolicy(Policy):
     The encoder reads ``n_obs_steps`` observations. An observation whose arrays carry that
     history axis ([n_obs_steps, ...]) is used as it is; a single observation is appended to
     the history this policy keeps (the first one repeated, as LeRobot fills its queues).
+
+    ``precision`` 'artifact' runs the compiled parts on their backend (int16 on the x5
+    simulator), 'float' their float graphs in onnxruntime. ``steps``/``scheduler`` override
+    the deployment's loop (DDPM or DDIM, 1..num_train_timesteps steps). Noise is drawn from
+    ``noise(shape)`` when given (e.g. torch's generator, to reproduce LeRobot's draws), else
+    from a numpy generator seeded with ``seed``.
     """
 
     def __init__(
@@ -143,6 +146,7 @@ class DiffusionChunkPolicy(Policy):
         scheduler: str | None = None,
         precision: str = "artifact",
         seed: int = 0,
+        noise: Noise | None = None,
     ) -> None:
         if precision not in PRECISIONS:
             raise RuntimeConfigError(f"precision {precision!r} is not one of {', '.join(PRECISIONS)}")
@@ -153,7 +157,8 @@ class DiffusionChunkPolicy(Policy):
         part = _FloatPart if precision == "float" else _CompiledPart
         self.encoder, self.unet = part(deployment.encoder), part(deployment.unet)
         self.loop = DenoisingLoop(self.config)
-        self.rng = np.random.default_rng(seed)
+        rng = np.random.default_rng(seed)
+        self.noise = noise or (lambda shape: rng.standard_normal(shape).astype(np.float32))
         self.chunk_size = self.config.n_action_steps
         self.history: dict[str, deque] = {}
         self.latency = deployment.latency_ms(self.steps) if precision == "artifact" else None
@@ -190,9 +195,6 @@ class DiffusionChunkPolicy(Policy):
         def unet(sample: np.ndarray, embedding: np.ndarray, cond: np.ndarray) -> np.ndarray:
             return self.unet({"sample": sample, "timestep_embedding": embedding, "global_cond": cond})
 
-        def noise(shape: tuple[int, ...]) -> np.ndarray:
-            return self.rng.standard_normal(shape).astype(np.float32)
-
-        actions = self.loop.run(global_cond, unet, steps=self.steps, scheduler=self.scheduler, noise=noise)
+        actions = self.loop.run(global_cond, unet, steps=self.steps, scheduler=self.scheduler, noise=self.noise)
         latency = self.latency["chunk_ms"] / 1e3 if self.latency else None
         return Prediction(to_chunk(actions, "diffusion policy"), latency)

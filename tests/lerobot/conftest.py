@@ -11,7 +11,9 @@ import pytest
 
 from edgec.frontends.lerobot.imports import lerobot_available
 
-needs_lerobot = pytest.mark.skipif(not lerobot_available(), reason="needs the lerobot extra (pip install 'edgec[lerobot]')")
+needs_lerobot = pytest.mark.skipif(
+    not lerobot_available(), reason="needs the lerobot extra (pip install 'edgec[lerobot]')"
+)
 IMAGE = (48, 64)
 
 

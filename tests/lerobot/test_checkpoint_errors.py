@@ -16,7 +16,11 @@ def _checkpoint(tmp_path, config):
     return tmp_path
 
 
-GOOD = {"type": "act", "input_features": {"observation.state": {"type": "STATE", "shape": [2]}}, "output_features": {"action": {"type": "ACTION", "shape": [2]}}}
+GOOD = {
+    "type": "act",
+    "input_features": {"observation.state": {"type": "STATE", "shape": [2]}},
+    "output_features": {"action": {"type": "ACTION", "shape": [2]}},
+}
 
 
 @pytest.mark.parametrize(

@@ -197,7 +197,9 @@ def dataset_samples(spec: str, specs: Sequence[Any]) -> Iterator[dict[str, np.nd
         vectors = dataset.vectors(episode, vector_keys) if vector_keys else {}
         for key, array in vectors.items():
             if len(array) < dataset.lengths[episode]:
-                raise CalibrationError(f"{spec}: episode {episode} has {len(array)} rows of {key!r}, not {dataset.lengths[episode]}")
+                raise CalibrationError(
+                    f"{spec}: episode {episode} has {len(array)} rows of {key!r}, not {dataset.lengths[episode]}"
+                )
         windows = {i: _window(i, plan) for i in indices}
         decoded = {
             key: dataset.frames(episode, key, sorted({j for w in windows.values() for j in w[key]}))

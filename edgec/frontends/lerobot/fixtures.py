@@ -136,7 +136,9 @@ def make_dataset(
             }
             for camera in cameras:  # smooth images: what a video codec keeps well
                 base = rng.random(3)[:, None, None] * np.linspace(0, 1, image[1])[None, None, :]
-                frame[f"observation.images.{camera}"] = (255 * np.broadcast_to(base, (3, *image))).astype(np.uint8).transpose(1, 2, 0)
+                frame[f"observation.images.{camera}"] = (
+                    (255 * np.broadcast_to(base, (3, *image))).astype(np.uint8).transpose(1, 2, 0)
+                )
             dataset.add_frame(frame, task="random")
         dataset.save_episode()
     return Path(root)

@@ -57,6 +57,20 @@ EXPECTED_SKIPS = {
         '# the ensemble\'s m, per scenario, on validation seeds 2000-2007 (section "Choosing m")',
     ),
     ("examples/plugin/README.md", "pip install -e examples/plugin"),
+    ("README.md", 'pip install -e ".[torch,lerobot]"'),
+    (
+        "examples/lerobot/README.md",
+        "python examples/lerobot/make_checkpoint.py act out/lerobot/act --tiny --dataset out/lerobot/data",
+    ),
+    (
+        "examples/lerobot/README.md",
+        "edgec export lerobot out/lerobot/act -o out/lerobot/act.onnx          # the ONNX alone",
+    ),
+    (
+        "examples/lerobot/README.md",
+        "edgec compile lerobot:out/lerobot/dp --target x5 -o out/lerobot/dp-x5 --set diffusion.scheduler=DDIM",
+    ),
+    ("examples/lerobot/README.md", "import edgec"),
 }
 
 

@@ -34,10 +34,12 @@ def diffusion_checkpoint(tmp_path_factory) -> Path:
 
 @pytest.fixture(scope="session")
 def lerobot_dataset(tmp_path_factory) -> Path:
-    """3 episodes of 12 frames (state 2, action 2, one 48x64 camera) written by LeRobot."""
+    """3 episodes of 12 frames (state 14, action 14, one 48x64 camera: the tiny ACT's features)
+    written by LeRobot."""
     from edgec.frontends.lerobot.fixtures import make_dataset
 
-    return make_dataset(tmp_path_factory.mktemp("dataset") / "tiny", episodes=3, frames=12, image=IMAGE)
+    root = tmp_path_factory.mktemp("dataset") / "tiny"
+    return make_dataset(root, episodes=3, frames=12, image=IMAGE, state_dim=14, action_dim=14)
 
 
 @pytest.fixture(autouse=True)

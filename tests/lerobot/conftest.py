@@ -6,7 +6,6 @@ from __future__ import annotations
 
 from pathlib import Path
 
-import numpy as np
 import pytest
 
 from edgec.frontends.lerobot.imports import lerobot_available
@@ -46,10 +45,3 @@ def lerobot_dataset(tmp_path_factory) -> Path:
 def _edgec_cache(tmp_path_factory, monkeypatch):
     """Exports of lerobot:DIR specs go to a per-session cache, not the user's."""
     monkeypatch.setenv("XDG_CACHE_HOME", str(tmp_path_factory.getbasetemp() / "cache"))
-
-
-def random_observation(rng: np.random.Generator, state_dim: int, image: tuple[int, int] = IMAGE) -> dict:
-    return {
-        "observation.state": rng.standard_normal(state_dim).astype(np.float32),
-        "observation.images.top": rng.random((3, *image), dtype=np.float32),
-    }

@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import needs_lerobot
+from lerobot_helpers import needs_lerobot
 
 pytestmark = needs_lerobot
 
@@ -62,7 +62,7 @@ def test_export_command_writes_the_onnx(act_checkpoint, tmp_path):
 
 
 def test_lerobot_policy_object_runs_in_the_control_loop(act_checkpoint):
-    from conftest import random_observation
+    from lerobot_helpers import random_observation
 
     from edgec.frontends.lerobot.checkpoint import load_policy, read_checkpoint
     from edgec.runtime import TEDA, ControlLoop, LeRobotPolicy, VirtualClock, as_policy

@@ -6,7 +6,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import IMAGE, needs_lerobot
+from lerobot_helpers import IMAGE, needs_lerobot
 
 from edgec.errors import CalibrationError
 from edgec.frontends.lerobot.dataset import parse_spec

@@ -7,7 +7,7 @@ import json
 
 import numpy as np
 import pytest
-from conftest import needs_lerobot, random_observation
+from lerobot_helpers import needs_lerobot, random_observation
 
 pytestmark = needs_lerobot
 

@@ -11,7 +11,7 @@ import subprocess
 import sys
 from pathlib import Path
 
-from conftest import needs_lerobot
+from lerobot_helpers import needs_lerobot
 
 pytestmark = needs_lerobot
 ROOT = Path(__file__).resolve().parents[2]

@@ -20,7 +20,14 @@ from typing import Any
 import numpy as np
 
 from edgec.errors import OptionError
-from edgec.frontends.lerobot.export import DIFFUSION_FILE, Exported, cache_dir, checkpoint_of, export_checkpoint
+from edgec.frontends.lerobot.export import (
+    DIFFUSION_FILE,
+    Exported,
+    cache_dir,
+    checkpoint_digest,
+    checkpoint_of,
+    export_checkpoint,
+)
 
 Progress = Callable[[str], None]
 UNET_CALIBRATION_SAMPLES = 32
@@ -33,10 +40,8 @@ STEP_OPS, EMBEDDING_OPS, FIXED_OPS = 10, 4, 3
 
 def exported_diffusion(spec: str, progress: Progress | None = None) -> Exported:
     """The cached export of a Diffusion Policy checkpoint (exported when missing)."""
-    from edgec.frontends.lerobot.export import _digest
-
     checkpoint = checkpoint_of(spec)
-    directory = cache_dir() / _digest(checkpoint) / "diffusion"
+    directory = cache_dir() / checkpoint_digest(checkpoint) / "diffusion"
     meta = directory / DIFFUSION_FILE
     if not meta.exists():
         if progress:

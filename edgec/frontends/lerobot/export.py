@@ -133,7 +133,7 @@ def cache_dir() -> Path:
     return Path(base) / "edgec" / "lerobot"
 
 
-def _digest(checkpoint: Checkpoint) -> str:
+def checkpoint_digest(checkpoint: Checkpoint) -> str:
     digest = hashlib.sha1((checkpoint.path / "config.json").read_bytes())
     stat = (checkpoint.path / "model.safetensors").stat()
     digest.update(f"{stat.st_size}:{stat.st_mtime_ns}".encode())
@@ -152,7 +152,7 @@ def resolve_lerobot(spec: str, status: Any = None) -> Path:
             f"artifacts with `edgec compile {spec} -o DIR`, not to one ONNX file"
         )
     name = checkpoint.path.resolve().name or "policy"
-    path = cache_dir() / _digest(checkpoint) / f"{name}.onnx"
+    path = cache_dir() / checkpoint_digest(checkpoint) / f"{name}.onnx"
     if not path.exists():
         if status is not None:
             status(f"exporting the LeRobot {checkpoint.type} policy {checkpoint.path} to {path}")

@@ -36,19 +36,22 @@ def test_not_a_dataset_is_one_line(tmp_path):
 
 
 @needs_lerobot
-def test_samples_are_lerobots_frames_and_states(lerobot_dataset):
+def test_samples_are_the_datasets_states_and_frames(lerobot_dataset):
+    """States as LeRobot stores them; frames as written, within the video codec's loss."""
     from lerobot.datasets.lerobot_dataset import LeRobotDataset
+
+    from edgec.frontends.lerobot.fixtures import synthetic_frame
 
     samples = list(calibration_samples(f"lerobot-dataset:{lerobot_dataset}:0-2:6", ACT_INPUTS))
     assert len(samples) == 6
-    reference = LeRobotDataset("local/edgec", root=lerobot_dataset, video_backend="pyav")
+    rows = LeRobotDataset("local/edgec", root=lerobot_dataset).hf_dataset
     picked = np.linspace(0, 35, 6).round().astype(int)  # 6 of the 3 x 12 frames, evenly spread
     for sample, index in zip(samples, picked):
-        item = reference[int(index)]
-        np.testing.assert_array_equal(sample["observation.state"][0], item["observation.state"].numpy())
-        frame = item["observation.images.top"].numpy()
+        np.testing.assert_array_equal(sample["observation.state"][0], rows[int(index)]["observation.state"].numpy())
+        written = synthetic_frame(0, int(index) // 12, int(index) % 12, IMAGE).transpose(2, 0, 1) / 255
         assert sample["observation.images.top"].shape == (1, 3, *IMAGE)
-        assert np.abs(sample["observation.images.top"][0] - frame).max() <= 1 / 255 + 1e-6
+        assert sample["observation.images.top"].dtype == np.float32
+        assert np.abs(sample["observation.images.top"][0] - written).mean() < 3 / 255
 
 
 @needs_lerobot

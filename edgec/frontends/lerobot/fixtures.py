@@ -127,18 +127,25 @@ def make_dataset(
             "names": ["height", "width", "channels"],
         }
     dataset = LeRobotDataset.create("local/edgec", fps=fps, root=Path(root), features=features, use_videos=True)
-    rng = np.random.default_rng(seed)
-    for _ in range(episodes):
-        for _ in range(frames):
+    for episode in range(episodes):
+        for index in range(frames):
+            rng = np.random.default_rng([seed, episode, index])
             frame = {
                 "observation.state": rng.standard_normal(state_dim).astype(np.float32),
                 "action": rng.standard_normal(action_dim).astype(np.float32),
             }
-            for camera in cameras:  # smooth images: what a video codec keeps well
-                base = rng.random(3)[:, None, None] * np.linspace(0, 1, image[1])[None, None, :]
-                frame[f"observation.images.{camera}"] = (
-                    (255 * np.broadcast_to(base, (3, *image))).astype(np.uint8).transpose(1, 2, 0)
-                )
+            for number, camera in enumerate(cameras):
+                frame[f"observation.images.{camera}"] = synthetic_frame(seed, episode, index, image, number)
             dataset.add_frame(frame, task="random")
         dataset.save_episode()
     return Path(root)
+
+
+def synthetic_frame(seed: int, episode: int, index: int, image: tuple[int, int], camera: int = 0):
+    """The frame :func:`make_dataset` writes (uint8 [H, W, 3]): a smooth colour gradient, which a
+    video codec keeps within a few grey levels."""
+    import numpy as np
+
+    rng = np.random.default_rng([seed, episode, index, 1 + camera])
+    ramp = np.linspace(0, 1, image[1])[None, :, None] * rng.uniform(0.2, 1.0, 3)[None, None, :]
+    return (255 * np.broadcast_to(ramp, (*image, 3))).astype(np.uint8)

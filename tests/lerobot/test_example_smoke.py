@@ -36,7 +36,8 @@ def test_readme_commands_run_from_checkpoint_to_loop(tmp_path):
     if shutil.which("edgec", path=str(Path(sys.executable).parent)) is None:  # edgec not installed: the module
         (bin_dir / "edgec").write_text(f'#!/bin/sh\nexec "{sys.executable}" -m edgec.cli "$@"\n')
         (bin_dir / "edgec").chmod(0o755)
-    (bin_dir / "python").symlink_to(sys.executable)
+    (bin_dir / "python").write_text(f'#!/bin/sh\nexec "{sys.executable}" "$@"\n')  # this venv's interpreter
+    (bin_dir / "python").chmod(0o755)
     env = {
         **os.environ,
         "PATH": f"{bin_dir}{os.pathsep}{Path(sys.executable).parent}{os.pathsep}{os.environ['PATH']}",

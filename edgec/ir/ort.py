@@ -76,6 +76,7 @@ def session(
     error: type[EdgecError] = ModelLoadError,
     byte_budget: int = DEFAULT_BYTE_BUDGET,
     config: Mapping[str, str] | None = None,
+    mem_pattern: bool = True,
 ) -> ort.InferenceSession:
     """An onnxruntime session on the CPU execution provider.
 
@@ -88,7 +89,9 @@ def session(
     arrays for initializers the model declares as external tensors (the caller keeps them
     alive); large initializers of an IR model or a ModelProto are handed over that way
     too. ``config`` holds further session config entries (``session.disable_quant_qdq``,
-    ...). A model onnxruntime refuses raises ``error`` with one line naming ``label``.
+    ...). ``mem_pattern=False`` turns off onnxruntime's memory pattern planning, whose first
+    run grows faster than the graph when it holds tens of thousands of small tensors. A
+    model onnxruntime refuses raises ``error`` with one line naming ``label``.
     """
     options = ort.SessionOptions()
     options.log_severity_level = _LOG_SEVERITY
@@ -97,6 +100,7 @@ def session(
         options.intra_op_num_threads = threads
     if inter_threads is not None:
         options.inter_op_num_threads = inter_threads
+    options.enable_mem_pattern = mem_pattern
     if not spinning:
         options.add_session_config_entry("session.intra_op.allow_spinning", "0")
     for key, value in (config or {}).items():

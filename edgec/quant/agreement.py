@@ -3,8 +3,9 @@ and per requantized tensor."""
 
 from __future__ import annotations
 
+import contextlib
 import math
-from collections.abc import Callable, Mapping, Sequence
+from collections.abc import Callable, Iterator, Mapping, Sequence
 from typing import Any
 
 import numpy as np
@@ -16,7 +17,7 @@ from edgec.quant.params import QuantParams
 from edgec.quant.qdq import build_qdq
 from edgec.quant.result import NodeAccuracy
 
-__all__ = ["Agreement", "float_reference", "output_agreement", "per_node_accuracy"]
+__all__ = ["Agreement", "float_reference", "output_agreement", "per_node_accuracy", "table_rows"]
 
 
 class Agreement:
@@ -72,41 +73,75 @@ def output_agreement(
 
 
 def per_node_accuracy(
-    proto: onnx.ModelProto, params: QuantParams, samples: Sequence[Mapping[str, np.ndarray]], **qdq_args: Any
+    proto: onnx.ModelProto,
+    params: QuantParams,
+    samples: Sequence[Mapping[str, np.ndarray]],
+    *,
+    qdq: tuple[onnx.ModelProto, Mapping[str, str]] | None = None,
+    float_outputs: Sequence[Mapping[str, np.ndarray]] | None = None,
+    **qdq_args: Any,
 ) -> tuple[list[NodeAccuracy], float, float]:
     """Float vs QDQ at every requantized tensor and at the outputs, over ``samples``; with
-    no samples, the rows of the table with NaN figures (nothing is run)."""
-    qdq, dq = build_qdq(proto, params, extra_outputs=True, **qdq_args)
+    no samples, the rows of the table with NaN figures (nothing is run).
+
+    ``qdq`` is ``build_qdq``'s result when the caller has it (else it is built). The
+    tensors compared become outputs of it and of ``proto`` only while the two sessions are
+    built: neither model is copied, and one run per sample and model gives the table and
+    the output figures. ``float_outputs`` (the plain float model's outputs per sample,
+    :func:`float_reference`) are what the outputs are compared to when given: the float
+    session of the table, with every tensor an output, is optimized less."""
+    model, dq = qdq if qdq is not None else build_qdq(proto, params, **qdq_args)
     if not samples:
-        producer = _producers(params)
-        return [NodeAccuracy(*producer(t), t, math.nan, math.nan) for t in dq], math.nan, math.nan
-    float_model = onnx.ModelProto()
-    float_model.CopyFrom(proto)
-    existing = {o.name for o in float_model.graph.output}
-    for t in dq:
-        if t not in existing:
-            float_model.graph.output.append(helper.make_empty_tensor_value_info(t))
-    f_session = eir.session(float_model)
-    del float_model
-    q_session = eir.oracle_session(qdq)
+        return table_rows(params, dq), math.nan, math.nan
+    with _extra_outputs(proto, list(dq)):
+        f_session = eir.session(proto)
+    with _extra_outputs(model, list(dq.values())):
+        q_session = eir.oracle_session(model)
     outputs = [o.name for o in proto.graph.output]
     tensors = list(dq)
     f_names = tensors + [o for o in outputs if o not in dq]
     q_names = [dq[t] for t in tensors] + [o for o in outputs if o not in dq]
     stats = {t: Agreement() for t in f_names}
-    for sample in samples:
+    out_stats = {o: Agreement() for o in outputs} if float_outputs is not None else stats
+    for k, sample in enumerate(samples):
         f_vals = f_session.run(f_names, dict(sample))
         q_vals = q_session.run(q_names, dict(sample))
         for t, a, b in zip(f_names, f_vals, q_vals, strict=True):
             stats[t].update(a, b)
+        if float_outputs is not None:
+            for o, b in zip(f_names, q_vals, strict=True):
+                if o in out_stats:
+                    out_stats[o].update(float_outputs[k][o], b)
     producer = _producers(params)
     rows = []
     for t in tensors:
         node, op, d = producer(t)
         rows.append(NodeAccuracy(node, op, t, d, stats[t].cosine, stats[t].sqnr_db))
-    out_cos = min(stats[o].cosine for o in outputs)
-    out_sqnr = min(stats[o].sqnr_db for o in outputs)
+    out_cos = min(out_stats[o].cosine for o in outputs)
+    out_sqnr = min(out_stats[o].sqnr_db for o in outputs)
     return rows, out_cos, out_sqnr
+
+
+def table_rows(params: QuantParams, dq: Mapping[str, str]) -> list[NodeAccuracy]:
+    """The rows of the per-node table, figures NaN (nothing measured)."""
+    producer = _producers(params)
+    return [NodeAccuracy(*producer(t), t, math.nan, math.nan) for t in dq]
+
+
+@contextlib.contextmanager
+def _extra_outputs(model: onnx.ModelProto, names: Sequence[str]) -> Iterator[None]:
+    """``names`` as outputs of ``model`` (those it does not have yet) inside the ``with``."""
+    graph = model.graph
+    count = len(graph.output)
+    existing = {o.name for o in graph.output}
+    try:
+        for name in names:
+            if name not in existing:
+                graph.output.append(helper.make_empty_tensor_value_info(name))
+                existing.add(name)
+        yield
+    finally:
+        del graph.output[count:]
 
 
 def _producers(params: QuantParams) -> Callable[[str], tuple[str, str, str]]:

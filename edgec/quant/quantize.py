@@ -15,7 +15,7 @@ from typing import Any
 import onnx
 import onnx_ir as ir
 
-from edgec.quant.agreement import float_reference, output_agreement, per_node_accuracy
+from edgec.quant.agreement import float_reference, output_agreement, per_node_accuracy, table_rows
 from edgec.quant.calibration.observers import METHODS
 from edgec.quant.calibration.run import Progress, calibrate
 from edgec.quant.calibration.sources import input_specs
@@ -112,17 +112,18 @@ def quantize_model(
         scores.update(sens_scores)
         timings["sensitivity"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    qdq, _ = build_qdq(proto, params, **qdq_args)
+    qdq, dq = build_qdq(proto, params, **qdq_args)
     timings["qdq"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     per_node: list[NodeAccuracy] = []
     out_cos, out_sqnr = 1.0, math.inf
     # after random calibration the figures say nothing: the table lists the tensors only
     measured = [] if random else evaluation[: opts.accuracy_samples]
-    if measured or (random and opts.accuracy_samples > 0):
-        per_node, out_cos, out_sqnr = per_node_accuracy(proto, params, measured, **qdq_args)
-        if measured:  # the output figures of the artifact's own QDQ and float models (no extra outputs)
-            out_cos, out_sqnr = output_agreement(float_reference(proto, measured), qdq, measured)
+    if measured:  # the output figures: the plain float model vs the table's QDQ runs (the artifact's QDQ)
+        reference = float_ref[: len(measured)] if float_ref is not None else float_reference(proto, measured)
+        per_node, out_cos, out_sqnr = per_node_accuracy(proto, params, measured, qdq=(qdq, dq), float_outputs=reference)
+    elif random and opts.accuracy_samples > 0:
+        per_node, out_cos, out_sqnr = table_rows(params, dq), math.nan, math.nan
     timings["accuracy"] = time.perf_counter() - t0
     if diagnostics is not None:
         for message in params.fallbacks:

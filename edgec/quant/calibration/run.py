@@ -1,14 +1,13 @@
 """The calibration run: one pass of the observer model over the samples.
 
-The observer model is the float model with each observed tensor's ``ReduceMax``,
-``ReduceMin`` and ``Size`` as outputs (or, with histograms, the tensor itself); onnxruntime runs it
-on ``workers`` samples at a time and the observers of
-:mod:`edgec.quant.calibration.observers` take the results.
+The observer model (:mod:`edgec.quant.calibration.observer_model`) is the float model
+with each observed tensor's max and min gathered into a few outputs (or, with
+histograms, the tensor itself); onnxruntime runs it on ``workers`` samples at a time and
+the observers of :mod:`edgec.quant.calibration.observers` take the results.
 """
 
 from __future__ import annotations
 
-import contextlib
 import math
 import os
 from collections.abc import Callable, Iterable, Iterator, Sequence
@@ -16,10 +15,10 @@ from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
-import onnx
 import onnx_ir as ir
 
 from edgec.errors import CalibrationError
+from edgec.quant.calibration.observer_model import ObserverOutputs, observer_model, proto_of
 from edgec.quant.calibration.observers import AbsMaxObserver, HistogramObserver
 from edgec.quant.calibration.sources import (
     calibration_samples,
@@ -47,47 +46,6 @@ class CalibrationStats:
         if method == "max" or tensor not in self.histograms:
             return self.absmax[tensor].threshold()
         return self.histograms[tensor].threshold(method, qmax, percentile)
-
-
-@contextlib.contextmanager
-def _observer_model(
-    source: Any, tensors: Sequence[str], histograms: bool
-) -> Iterator[tuple[onnx.ModelProto, list[str]]]:
-    """The model with each tensor's ReduceMax, ReduceMin and Size as outputs (three per tensor), or
-    with ``histograms`` the tensor itself (one), and the names of those outputs.
-
-    The nodes and outputs are added to ``source`` (a ModelProto, else the IR model's
-    proto) for the duration of the ``with`` and removed after it, so the weights are never
-    copied: ``edgec.ir.session`` hands the large ones to onnxruntime from memory."""
-    from onnx import helper
-
-    from edgec import ir as eir
-
-    proto = source if isinstance(source, onnx.ModelProto) else eir.model_to_proto(source)
-    graph = proto.graph
-    node_count, output_count = len(graph.node), len(graph.output)
-    existing = {o.name for o in graph.output}
-    outputs = []
-    try:
-        for index, name in enumerate(tensors):
-            if histograms:
-                if name not in existing:
-                    graph.output.append(helper.make_empty_tensor_value_info(name))
-                    existing.add(name)
-                outputs.append(name)
-                continue
-            # max and min rather than max(abs): two reads of the tensor, no |t| copy written;
-            # no axes: reduce over everything (the same in every opset)
-            for op in ("ReduceMax", "ReduceMin", "Size"):
-                name_out = f"__edgec_{op.lower()}_{index}"
-                attrs = {"keepdims": 0} if op != "Size" else {}
-                graph.node.append(helper.make_node(op, [name], [name_out], name=name_out, **attrs))
-                graph.output.append(helper.make_empty_tensor_value_info(name_out))
-                outputs.append(name_out)
-        yield proto, outputs
-    finally:
-        del graph.node[node_count:]
-        del graph.output[output_count:]
 
 
 class _Runner:
@@ -165,7 +123,7 @@ def calibrate(
     absmax = {t: AbsMaxObserver() for t in tensors}
     hists = {t: HistogramObserver(bins) for t in tensors} if histograms else {}
     session = None
-    output_names: list[str] = []
+    layout = ObserverOutputs()
     workers = 1
     if inner:
         # Samples are independent: ``workers`` single-threaded runs in flight use the cores
@@ -173,8 +131,11 @@ def calibrate(
         if threads is None:
             workers = max(1, min(2, os.cpu_count() or 1))
             threads = max(1, (os.cpu_count() or 1) // workers)
-        with _observer_model(proto if proto is not None else model, inner, histograms) as (observer, output_names):
-            session = eir.session(observer, threads=threads, label="the calibration model", error=CalibrationError)
+        with observer_model(proto_of(proto if proto is not None else model), inner, histograms) as (observer, layout):
+            # no memory pattern: its first run grows with the number of small tensors (the observers')
+            session = eir.session(
+                observer, threads=threads, label="the calibration model", error=CalibrationError, mem_pattern=False
+            )
     total = sample_total(source, specs, random_samples)
     kept: list[dict[str, np.ndarray]] = []
     count = 0
@@ -193,14 +154,13 @@ def calibrate(
                 absmax[name].update(value)
                 hists[name].update(value)
         else:
-            for i, name in enumerate(inner):
-                high, low, size = results[3 * i : 3 * i + 3]
-                absmax[name].update_amax(max(float(high), -float(low)), int(size))
+            for name, high, low, size in layout.ranges(results):
+                absmax[name].update_amax(max(high, -low), size)
 
     samples = calibration_samples(source, specs, random_samples=random_samples, seed=seed)
     if progress is not None:
         progress(0, total)
-    with _Runner(session, output_names, workers) as runner:
+    with _Runner(session, layout.names, workers) as runner:
         for sample, results in runner.map(samples):
             observe(sample, results)
             del results

@@ -21,6 +21,13 @@ _SIZE_FROM_DATA = {"ConstantOfShape", "Expand", "Tile", "Range", "Resize", "Upsa
 # onnxsim would turn a rank-3 MatMul + Add into Reshape -> 2D Gemm -> Reshape. That changes
 # tensor ranks, which is the ISU pass's job, not simplify's: keep them unless asked.
 _GEMM_FUSIONS = ["fuse_matmul_add_bias_into_gemm", "fuse_matmul_add_bias_into_gemm_batched"]
+# onnxsim passes that look each candidate's constant up by a linear search of the
+# initializers (quadratic on large graphs): skipped when the graph offers them nothing
+# to rewrite (_idle_passes), which leaves the result as it was.
+_UNIT_PASS = "eliminate_nop_with_unit"  # x + 0, x * 1, ...: needs a constant of zeros or ones
+_LAYER_NORM_PASS = "fuse_layer_norm"  # the ReduceMean pattern of a LayerNormalization
+# Ops onnxsim folds to constants without all their inputs being constant.
+_SHAPE_OPS = {"Shape", "Size"}
 # onnxsim refuses a folding threshold of 2 GB or more.
 _MAX_FOLD_BYTES = 2**31 - 2**20
 
@@ -69,7 +76,7 @@ class Simplify(Pass):
                 check_n=0,
                 skip_fuse_bn=not opts.fuse_bn,
                 skip_constant_folding=not opts.constant_folding,
-                skipped_optimizers=None if opts.fuse_gemm else list(_GEMM_FUSIONS),
+                skipped_optimizers=([] if opts.fuse_gemm else list(_GEMM_FUSIONS)) + _idle_passes(proto),
                 tensor_size_threshold=f"{max(1, min(ctx.byte_budget, _MAX_FOLD_BYTES) // 2**20)}MB",
             )
         except Exception as exc:  # onnxsim rejects some valid models: keep the model as it was
@@ -84,6 +91,53 @@ class Simplify(Pass):
         _canonical_forms(new_model, opts, stats)
         stats["nodes_after"] = len(new_model.graph)
         return PassResult(new_model, True, stats, diagnostics)
+
+
+def _idle_passes(proto: onnx.ModelProto) -> list[str]:
+    """The quadratic onnxsim passes that cannot apply to ``proto``, in one linear scan.
+
+    ``fuse_layer_norm`` needs a ReduceMean. ``eliminate_nop_with_unit`` needs a constant
+    of all zeros or all ones; constant folding can make one, so the pass is kept when any
+    node would fold (its inputs all constant, or a Shape / Size)."""
+    nodes = _all_nodes(proto.graph)
+    idle = [] if any(n.op_type == "ReduceMean" for n in nodes) else [_LAYER_NORM_PASS]
+    constants = {t.name for t in proto.graph.initializer}
+    tensors = list(proto.graph.initializer)
+    for n in nodes:
+        if n.op_type == "Constant":
+            constants.update(n.output)
+            tensors += [a.t for a in n.attribute if a.name == "value"]
+            if any(a.name != "value" for a in n.attribute):  # value_float(s), value_int(s): treat as a unit
+                return idle
+    if len(nodes) != len(proto.graph.node):  # subgraphs hold constants of their own: keep the pass
+        return idle
+    if any(n.op_type in _SHAPE_OPS or (n.input and all(x in constants for x in n.input if x)) for n in nodes):
+        return idle
+    if any(_is_unit(t) for t in tensors):
+        return idle
+    return [*idle, _UNIT_PASS]
+
+
+def _all_nodes(graph: onnx.GraphProto) -> list[onnx.NodeProto]:
+    """The nodes of ``graph`` and of its subgraphs."""
+    nodes = []
+    for node in graph.node:
+        nodes.append(node)
+        for attr in node.attribute:
+            for sub in [attr.g] if attr.HasField("g") else list(attr.graphs):
+                nodes += _all_nodes(sub)
+    return nodes
+
+
+def _is_unit(tensor: onnx.TensorProto) -> bool:
+    """Whether ``tensor`` holds only zeros or only ones (an unreadable one counts as a unit)."""
+    try:
+        array = onnx.numpy_helper.to_array(tensor)
+    except Exception:  # external data not loaded, an odd type: assume the pass may apply
+        return True
+    if array.dtype.kind not in "biuf":
+        return False
+    return bool(array.size) and (not np.any(array) or bool(np.all(array == 1)))
 
 
 def _canonical_forms(model: ir.Model, opts: SimplifyOptions, stats: dict) -> bool:

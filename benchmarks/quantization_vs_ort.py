@@ -7,6 +7,9 @@ activations and weights. Measured, side by side, for each sample count:
 * ``seconds``: wall time of calibration + quantization (onnxruntime: ``quantize_static``
   with MinMax, QDQ, QInt16/QInt16, symmetric; edgec: :func:`quantize_model` with
   ``method=max``, first without the per-node accuracy table, then with it);
+* ``compile_seconds`` (``--compile``): the whole ``edgec compile --target x5`` on the same
+  samples (in-process: the imports are warm for both), and its ratio to onnxruntime;
+* with ``--repeats N`` each timing is the median of N alternating runs;
 * ``sqnr_db``: output SQNR of each QDQ model against the float model, on held-out
   samples (``--held-out`` more from another seed) run in onnxruntime; for edgec also the
   integer simulator's outputs (:mod:`edgec.backends.x5.intsim`).
@@ -100,6 +103,8 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--cache", type=Path, default=Path(tempfile.gettempdir()) / "edgec-bench")
     parser.add_argument("--no-sim", action="store_true", help="skip the integer simulator")
     parser.add_argument("--held-out", type=int, default=4, help="held-out samples for the SQNR")
+    parser.add_argument("--compile", action="store_true", help="also time the whole compile for x5")
+    parser.add_argument("--repeats", type=int, default=1, help="median of this many alternating runs")
     args = parser.parse_args(argv)
 
     from edgec import ir as eir
@@ -114,20 +119,41 @@ def main(argv: list[str] | None = None) -> int:
     for count in args.samples:
         calib = samples_for(path, count, seed=0)
         entry: dict = {"samples": count}
-        with tempfile.TemporaryDirectory() as tmp:
-            ort_out = Path(tmp) / "ort_qdq.onnx"
-            entry["ort_seconds"] = ort_quantize(path, calib, ort_out)
-            ort_session = eir.session(onnx.load(str(ort_out)), optimize="basic")
-            entry["ort_sqnr_db"] = sqnr(reference, run_all(ort_session, held_out))
-            del ort_session
-        model = eir.load_model(path)
-        start = time.perf_counter()
-        result = quantize_model(model, calib, QuantizeOptions(progress=False, accuracy_samples=0))
-        entry["edgec_seconds"] = time.perf_counter() - start
-        entry["edgec_stage_seconds"] = {k: round(v, 3) for k, v in result.seconds.items()}
-        start = time.perf_counter()
-        with_table = quantize_model(eir.load_model(path), calib, QuantizeOptions(progress=False, accuracy_samples=2))
-        entry["edgec_seconds_with_per_node_table"] = time.perf_counter() - start
+        times: dict[str, list[float]] = {"ort": [], "edgec": [], "table": [], "compile": []}
+        for _ in range(args.repeats):
+            with tempfile.TemporaryDirectory() as tmp:
+                ort_out = Path(tmp) / "ort_qdq.onnx"
+                times["ort"].append(ort_quantize(path, calib, ort_out))
+                if "ort_sqnr_db" not in entry:
+                    ort_session = eir.session(onnx.load(str(ort_out)), optimize="basic")
+                    entry["ort_sqnr_db"] = sqnr(reference, run_all(ort_session, held_out))
+                    del ort_session
+            model = eir.load_model(path)
+            start = time.perf_counter()
+            result = quantize_model(model, calib, QuantizeOptions(progress=False, accuracy_samples=0))
+            times["edgec"].append(time.perf_counter() - start)
+            entry["edgec_stage_seconds"] = {k: round(v, 3) for k, v in result.seconds.items()}
+            start = time.perf_counter()
+            with_table = quantize_model(eir.load_model(path), calib, QuantizeOptions(progress=False))
+            times["table"].append(time.perf_counter() - start)
+            entry["edgec_stage_seconds_with_per_node_table"] = {k: round(v, 3) for k, v in with_table.seconds.items()}
+            if args.compile:
+                from edgec.compiler import compile_model
+
+                with tempfile.TemporaryDirectory() as tmp:
+                    start = time.perf_counter()
+                    compile_model(path, "x5", Path(tmp) / "out", calibration=calib)
+                    times["compile"].append(time.perf_counter() - start)
+                    report_passes = json.loads((Path(tmp) / "out" / "report.json").read_text())["passes"]
+                    entry["compile_pass_seconds"] = {p["name"]: round(p["seconds"], 3) for p in report_passes}
+        entry["ort_seconds"] = float(np.median(times["ort"]))
+        entry["edgec_seconds"] = float(np.median(times["edgec"]))
+        entry["edgec_seconds_with_per_node_table"] = float(np.median(times["table"]))
+        entry["runs"] = {k: [round(t, 3) for t in v] for k, v in times.items() if v}
+        if args.compile:
+            entry["compile_seconds"] = float(np.median(times["compile"]))
+            entry["compile_ratio"] = entry["compile_seconds"] / entry["ort_seconds"]
+            entry["accept_compile"] = entry["compile_ratio"] <= 1.0
         entry["edgec_min_cosine"] = with_table.min_cosine
         qdq_session = eir.session(result.qdq, optimize="basic")
         entry["edgec_sqnr_db"] = sqnr(reference, run_all(qdq_session, held_out))

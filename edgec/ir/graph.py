@@ -27,13 +27,13 @@ import contextvars
 import itertools
 import logging
 from collections.abc import Iterable, Iterator
+from typing import Any
 
 import networkx as nx
 import numpy as np
 import onnx_ir as ir
 from onnx_ir.passes.common import (
     RemoveUnusedNodesPass,
-    ShapeInferencePass,
     TopologicalSortPass,
 )
 
@@ -330,6 +330,74 @@ def quiet_onnx_ir() -> None:
 def infer_shapes(model: ir.Model) -> ir.Model:
     """Run onnx shape inference (data propagation on, not strict) and write the inferred
     types and shapes back onto the IR values. Returns ``model`` (updated in place); when
-    inference fails the model is returned unchanged."""
-    inference = ShapeInferencePass(check_type=False, strict_mode=False, data_prop=True)
-    return inference(model).model
+    inference fails the model is returned unchanged.
+
+    onnx_ir's ShapeInferencePass does the same, but declares each initializer a graph
+    input after a membership test on the input list: quadratic in the initializers. Here
+    the test is a set's, and the weights' data is left out of the serialized model."""
+    import onnx
+
+    try:
+        proto = _without_large_initializers(model)
+        inferred = onnx.shape_inference.infer_shapes(proto, check_type=False, strict_mode=False, data_prop=True)
+    except Exception:  # shape inference is best effort
+        logging.getLogger("onnx_ir").debug("shape inference failed: the model is left unchanged", exc_info=True)
+        return model
+    _merge_inferred(model, ir.serde.deserialize_model(inferred))
+    return model
+
+
+# Initializers larger than this are declared as inputs (type and shape, no data) for shape inference.
+_INFERENCE_KEEP_BYTES = 1000
+
+
+def _without_large_initializers(model: ir.Model) -> Any:
+    """``model`` serialized with every initializer also a graph input and the data of the
+    large ones left out (as onnx_ir's ``call_onnx_api``); ``model`` is left as it was."""
+    graph = model.graph
+    values = tuple(graph.initializers.values())
+    tensors = {v.name: v.const_value for v in values}
+    count = len(graph.inputs)
+    present = set(graph.inputs)
+    try:
+        for value in values:
+            tensor = value.const_value
+            if tensor is not None:
+                if value.shape is None:
+                    value.shape = tensor.shape
+                if value.dtype is None:
+                    value.dtype = tensor.dtype
+            if value not in present:
+                graph.inputs.append(value)
+                present.add(value)
+            if tensor is None or tensor.nbytes > _INFERENCE_KEEP_BYTES:
+                value.const_value = None
+                graph.initializers.pop(value.name)
+        return ir.serde.serialize_model(model)
+    finally:
+        for value in values:
+            value.const_value = tensors[value.name]
+            if value.name not in graph.initializers:
+                if value.const_value is not None:
+                    graph.register_initializer(value)
+                else:
+                    graph.initializers.add(value)
+        inputs = graph.inputs[:count]
+        graph.inputs.clear()
+        graph.inputs.extend(inputs)
+
+
+def _merge_inferred(model: ir.Model, inferred: ir.Model) -> None:
+    """Copy the shapes and types of ``inferred`` onto ``model``'s values of the same names."""
+    for original, found in zip(model.graphs(), inferred.graphs(), strict=False):
+        known = ir.convenience.create_value_mapping(found)
+        for name, value in ir.convenience.create_value_mapping(original).items():
+            other = known.get(name)
+            if other is None:
+                continue
+            if other.shape is not None and value.shape != other.shape:
+                value.shape = other.shape
+            if value.type is None and other.type is not None:
+                value.type = other.type
+            elif other.dtype is not None and value.dtype != other.dtype:
+                value.dtype = other.dtype

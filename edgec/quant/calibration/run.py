@@ -131,7 +131,9 @@ def calibrate(
         if threads is None:
             workers = max(1, min(2, os.cpu_count() or 1))
             threads = max(1, (os.cpu_count() or 1) // workers)
-        with observer_model(proto_of(proto if proto is not None else model), inner, histograms) as (observer, layout):
+        types = {v.name: v.dtype.value for n in model.graph for v in n.outputs if v.dtype is not None}
+        source_proto = proto_of(proto if proto is not None else model)
+        with observer_model(source_proto, inner, histograms, types) as (observer, layout):
             # no memory pattern: its first run grows with the number of small tensors (the observers')
             session = eir.session(
                 observer, threads=threads, label="the calibration model", error=CalibrationError, mem_pattern=False

@@ -57,12 +57,15 @@ def quantize_model(
     if units is None:
         units = units_of(model)
     proto = eir.model_to_proto(model)
+    timings["serialize"] = time.perf_counter() - start
     overrides = parse_overrides(opts.dtype_override)
-    g = GraphView.of(proto)
+    t0 = time.perf_counter()
+    g = GraphView.of(proto)  # with shape inference (the element types)
+    timings["graph_view"] = time.perf_counter() - t0
     nodes, tensors, observed = plan_quantization(g, units, opts.dtype, overrides)
     upgraded = upgrade_opset(proto)
     qdq_args = {"upgraded": upgraded, "graph_view": g}
-    timings["plan"] = time.perf_counter() - start
+    timings["plan"] = time.perf_counter() - start  # serialize and graph_view included
     needs_hist = opts.method != "max"
     keep = max(opts.accuracy_samples, 1 if opts.method == "auto" or opts.sensitivity else 0)
     random = isinstance(calibration, str) and calibration == "random"
@@ -83,6 +86,7 @@ def quantize_model(
     evaluation = part.evaluation if part is not None else stats.kept
     basis = "unknown" if random else (part.basis if part is not None else "in-sample")
     timings["calibrate"] = stats.seconds
+    timings["calibrate_setup"] = stats.setup_seconds  # observer model + session; the rest is the forward passes
     t0 = time.perf_counter()
     methods = list(METHODS) if opts.method == "auto" else [opts.method]
     candidates = {

@@ -41,6 +41,7 @@ class CalibrationStats:
     histograms: dict[str, HistogramObserver] = field(default_factory=dict)
     kept: list[dict[str, np.ndarray]] = field(default_factory=list)
     seconds: float = 0.0
+    setup_seconds: float = 0.0  # of ``seconds``: the observer model and its session (the rest runs samples)
 
     def threshold(self, tensor: str, method: str, qmax: int, percentile: float = 99.99) -> float:
         if method == "max" or tensor not in self.histograms:
@@ -138,6 +139,7 @@ def calibrate(
             session = eir.session(
                 observer, threads=threads, label="the calibration model", error=CalibrationError, mem_pattern=False
             )
+    setup = time.perf_counter() - start
     total = sample_total(source, specs, random_samples)
     kept: list[dict[str, np.ndarray]] = []
     count = 0
@@ -174,4 +176,4 @@ def calibrate(
     for name, obs in absmax.items():
         if not math.isfinite(obs.amax):
             raise CalibrationError(f"tensor '{name}' reached a non-finite value during calibration")
-    return CalibrationStats(count, absmax, hists, kept, time.perf_counter() - start)
+    return CalibrationStats(count, absmax, hists, kept, time.perf_counter() - start, setup)

@@ -15,7 +15,7 @@ from typing import Any
 import onnx
 import onnx_ir as ir
 
-from edgec.quant.agreement import float_reference, output_agreement, per_node_accuracy
+from edgec.quant.agreement import float_reference, output_agreement, per_node_accuracy, table_rows
 from edgec.quant.calibration.observers import METHODS
 from edgec.quant.calibration.run import Progress, calibrate
 from edgec.quant.calibration.sources import input_specs
@@ -57,12 +57,15 @@ def quantize_model(
     if units is None:
         units = units_of(model)
     proto = eir.model_to_proto(model)
+    timings["serialize"] = time.perf_counter() - start
     overrides = parse_overrides(opts.dtype_override)
-    g = GraphView.of(proto)
+    t0 = time.perf_counter()
+    g = GraphView.of(proto)  # with shape inference (the element types)
+    timings["graph_view"] = time.perf_counter() - t0
     nodes, tensors, observed = plan_quantization(g, units, opts.dtype, overrides)
     upgraded = upgrade_opset(proto)
     qdq_args = {"upgraded": upgraded, "graph_view": g}
-    timings["plan"] = time.perf_counter() - start
+    timings["plan"] = time.perf_counter() - start  # serialize and graph_view included
     needs_hist = opts.method != "max"
     keep = max(opts.accuracy_samples, 1 if opts.method == "auto" or opts.sensitivity else 0)
     random = isinstance(calibration, str) and calibration == "random"
@@ -83,6 +86,7 @@ def quantize_model(
     evaluation = part.evaluation if part is not None else stats.kept
     basis = "unknown" if random else (part.basis if part is not None else "in-sample")
     timings["calibrate"] = stats.seconds
+    timings["calibrate_setup"] = stats.setup_seconds  # observer model + session; the rest is the forward passes
     t0 = time.perf_counter()
     methods = list(METHODS) if opts.method == "auto" else [opts.method]
     candidates = {
@@ -112,17 +116,18 @@ def quantize_model(
         scores.update(sens_scores)
         timings["sensitivity"] = time.perf_counter() - t0
     t0 = time.perf_counter()
-    qdq, _ = build_qdq(proto, params, **qdq_args)
+    qdq, dq = build_qdq(proto, params, **qdq_args)
     timings["qdq"] = time.perf_counter() - t0
     t0 = time.perf_counter()
     per_node: list[NodeAccuracy] = []
     out_cos, out_sqnr = 1.0, math.inf
     # after random calibration the figures say nothing: the table lists the tensors only
     measured = [] if random else evaluation[: opts.accuracy_samples]
-    if measured or (random and opts.accuracy_samples > 0):
-        per_node, out_cos, out_sqnr = per_node_accuracy(proto, params, measured, **qdq_args)
-        if measured:  # the output figures of the artifact's own QDQ and float models (no extra outputs)
-            out_cos, out_sqnr = output_agreement(float_reference(proto, measured), qdq, measured)
+    if measured:  # the output figures: the plain float model vs the table's QDQ runs (the artifact's QDQ)
+        reference = float_ref[: len(measured)] if float_ref is not None else float_reference(proto, measured)
+        per_node, out_cos, out_sqnr = per_node_accuracy(proto, params, measured, qdq=(qdq, dq), float_outputs=reference)
+    elif random and opts.accuracy_samples > 0:
+        per_node, out_cos, out_sqnr = table_rows(params, dq), math.nan, math.nan
     timings["accuracy"] = time.perf_counter() - t0
     if diagnostics is not None:
         for message in params.fallbacks:

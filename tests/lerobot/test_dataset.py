@@ -9,7 +9,7 @@ import pytest
 from lerobot_helpers import IMAGE, needs_lerobot
 
 from edgec.errors import CalibrationError
-from edgec.frontends.lerobot.dataset import parse_spec
+from edgec.quant.calibration.lerobot_dataset import parse_spec
 from edgec.quant.calibration.sources import InputSpec, calibration_samples
 
 F32 = np.dtype(np.float32)

@@ -8,7 +8,7 @@ memory does not grow with their number.
   sub-directory holding ``<input>.npy`` files is one sample; for a one-input model every
   ``*.npy`` is one sample;
 * ``"lerobot-dataset:DIR[:EPISODES[:SAMPLES]]"``: a LeRobot dataset on disk (states from its
-  parquet files, frames decoded from its videos; :mod:`edgec.frontends.lerobot.dataset`);
+  parquet files, frames decoded from its videos; :mod:`edgec.quant.calibration.lerobot_dataset`);
 * ``"random"``: ``random_samples`` deterministic N(0, 1) samples (timing-only compiles;
   accuracy is then unknown and not reported);
 * any Python iterable of ``{input name: array}`` dicts (a list, a generator, ...).
@@ -86,7 +86,7 @@ def calibration_samples(
         raw: Iterable[Mapping[str, Any]] = gaussian_samples(specs, random_samples, seed)
         label = "random"
     elif isinstance(source, str) and source.startswith(LEROBOT_DATASET):
-        from edgec.frontends.lerobot.dataset import dataset_samples
+        from edgec.quant.calibration.lerobot_dataset import dataset_samples
 
         raw, label = dataset_samples(source, specs), source
     elif isinstance(source, (str, os.PathLike)):

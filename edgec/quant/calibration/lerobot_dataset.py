@@ -25,7 +25,8 @@ from typing import Any
 import numpy as np
 
 from edgec.errors import CalibrationError
-from edgec.frontends.lerobot import DATASET_PREFIX
+
+DATASET_PREFIX = "lerobot-dataset:"
 
 DEFAULT_SAMPLES = 64
 META_BYTE_BUDGET = 64 << 20

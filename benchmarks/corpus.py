@@ -30,54 +30,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-_SCHEMA_LIBRARY: Any = None
-
-
-def define_torchvision_schemas() -> None:
-    """Define the ``torchvision::nms``/``qnms`` operator schemas before torchvision is imported.
-
-    A torchvision wheel built for CUDA fails to load its C++ ops on a CPU-only torch, and its
-    import then stops at ``operator torchvision::nms does not exist`` (its meta registrations
-    need the schema). Defining the two schemas lets the Python side import; nms itself is
-    never called by the corpus. Does nothing when the ops already exist.
-    """
-    global _SCHEMA_LIBRARY
-    import torch
-
-    if _SCHEMA_LIBRARY is not None:
-        return
-    _load_torchvision_ops()
-    try:
-        torch._C._dispatch_find_schema_or_throw("torchvision::nms", "")
-        return  # torchvision's own ops loaded (or the schemas are defined already)
-    except RuntimeError:
-        pass
-    library = torch.library.Library("torchvision", "FRAGMENT")
-    for name in ("nms", "qnms"):
-        library.define(f"{name}(Tensor dets, Tensor scores, float iou_threshold) -> Tensor")
-    _SCHEMA_LIBRARY = library  # keep the library alive: dropping it removes the schemas
-
-
-def _load_torchvision_ops() -> None:
-    """Load torchvision's C++ op libraries the way its import would, if they load on this torch.
-
-    A matching build registers the real ``torchvision::nms``, and defining it here too would
-    then abort the process at torchvision's import (a duplicate registration); a mismatched
-    build fails to load, which torchvision's own import also tolerates.
-    """
-    import importlib.util
-
-    import torch
-
-    spec = importlib.util.find_spec("torchvision")  # finds the package without importing it
-    if spec is None or not spec.submodule_search_locations:
-        return
-    for folder in spec.submodule_search_locations:
-        for library in sorted(Path(folder).glob("_C*.so")) + sorted(Path(folder).glob("_C*.pyd")):
-            try:
-                torch.ops.load_library(str(library))
-            except (OSError, RuntimeError):
-                continue
+from edgec.frontends.lerobot.imports import define_torchvision_schemas
 
 
 @dataclass

@@ -422,18 +422,9 @@ class IntegerReference:
         threads: int | None = 1,
         expose: bool = False,
     ) -> None:
-        from edgec import ir as eir
-        from edgec.backends.x5.segments import SegmentedProgram, SegmentModel
+        from edgec.backends.x5.segments import SegmentedProgram
 
-        proto = model if isinstance(model, onnx.ModelProto) else eir.model_to_proto(model)
-        inits = {t.name for t in proto.graph.initializer}
-        inputs = [i.name for i in proto.graph.input if i.name not in inits]
-        outputs = [o.name for o in proto.graph.output]
-        if partition is None:
-            segment = SegmentModel(0, "bpu", proto, inputs, outputs, [n.name for n in proto.graph.node])
-            self.program = SegmentedProgram.from_segments([segment], inputs, outputs)
-        else:
-            self.program = SegmentedProgram(model, partition)
+        self.program = SegmentedProgram.of_model(model, partition)
         self.runner = ReferenceRunner(params, threads, expose)
         self.params = params
 

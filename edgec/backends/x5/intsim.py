@@ -494,21 +494,9 @@ class IntegerSimulator:
     """
 
     def __init__(self, model: Any, params: QuantParams, partition: PartitionResult | None = None) -> None:
-        from edgec import ir as eir
-        from edgec.backends.x5.segments import SegmentedProgram, SegmentModel
+        from edgec.backends.x5.segments import SegmentedProgram
 
-        if isinstance(model, onnx.ModelProto):
-            proto = model
-        else:
-            proto = eir.model_to_proto(model)
-        inits = {t.name for t in proto.graph.initializer}
-        inputs = [i.name for i in proto.graph.input if i.name not in inits]
-        outputs = [o.name for o in proto.graph.output]
-        if partition is None:
-            segment = SegmentModel(0, "bpu", proto, inputs, outputs, [n.name for n in proto.graph.node])
-            self.program = SegmentedProgram.from_segments([segment], inputs, outputs)
-        else:
-            self.program = SegmentedProgram(model, partition)
+        self.program = SegmentedProgram.of_model(model, partition)
         self.runner = IntegerRunner(params)
         self.params = params
         self.threads = set_blas_threads(requested_threads())  # EDGEC_THREADS, else the BLAS default

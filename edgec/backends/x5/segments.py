@@ -141,6 +141,20 @@ class SegmentedProgram:
         program._setup(segments, inputs, outputs)
         return program
 
+    @classmethod
+    def of_model(cls, model: ir.Model | onnx.ModelProto, partition: PartitionResult | None) -> SegmentedProgram:
+        """The partition's segments, or, with no partition, the whole model as one BPU segment."""
+        if partition is not None:
+            return cls(model, partition)
+        from edgec import ir as eir
+
+        proto = model if isinstance(model, onnx.ModelProto) else eir.model_to_proto(model)
+        inits = {t.name for t in proto.graph.initializer}
+        inputs = [i.name for i in proto.graph.input if i.name not in inits]
+        outputs = [o.name for o in proto.graph.output]
+        segment = SegmentModel(0, "bpu", proto, inputs, outputs, [n.name for n in proto.graph.node])
+        return cls.from_segments([segment], inputs, outputs)
+
     # ------------------------------------------------------------------ running
 
     def run(self, inputs: Mapping[str, np.ndarray], runner: Runners | None = None) -> dict[str, np.ndarray]:

@@ -5,12 +5,12 @@ The networks are built by LeRobot itself (the ``lerobot`` extra) from the checkp
 code on its own weights; only the normalizers are replaced (by the same arithmetic on the
 same statistics, without the data-dependent asserts that stop ``torch.export``). Modules:
 ``checkpoint`` (reading the directory), ``act`` and ``diffusion`` (the exported graphs),
-``export`` (``lerobot:PATH`` specs), ``dataset`` (LeRobot-format datasets for calibration),
-``deploy`` (a Diffusion Policy as a deployment of two artifacts).
+``export`` (``lerobot:PATH`` specs),
+``deploy`` (a Diffusion Policy as a deployment of two artifacts). LeRobot-format datasets
+are a calibration source: :mod:`edgec.quant.calibration.lerobot_dataset`.
 """
 
 LEROBOT_PREFIX = "lerobot:"
-DATASET_PREFIX = "lerobot-dataset:"
 
 
 def is_lerobot(spec: object) -> bool:

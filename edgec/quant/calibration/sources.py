@@ -32,8 +32,8 @@ import onnx_ir as ir
 
 from edgec.errors import CalibrationError
 from edgec.ir.files import check_array_dtype, open_regular, read_arrays
+from edgec.quant.calibration.lerobot_dataset import DATASET_PREFIX as LEROBOT_DATASET
 
-LEROBOT_DATASET = "lerobot-dataset:"
 # The largest calibration file (or .npz member) read whole.
 CALIBRATION_BYTE_BUDGET = 4 << 30
 

@@ -2,7 +2,10 @@
 
 Every artifact has ``model.onnx``, ``program.json`` (what the backend needs to load
 it, including which backend), ``report.json`` and ``report.md``; backends add their
-own files. An artifact is written into a temporary directory and put in place only
+own files. An artifact whose ONNX files share weights keeps them in one data file at its
+root (program.json's ``weights``: file and size; :class:`edgec.ir.SharedWeights`), each
+distinct tensor once. Format 2 is that layout; format 1 (an earlier edgec: every ONNX file
+self-contained, segments in ``segments/``) is still read. An artifact is written into a temporary directory and put in place only
 when complete, so a failed compile leaves nothing behind; where ``-o`` may write and
 how an artifact replaces another is in :mod:`edgec.output_dir`.
 """
@@ -23,7 +26,8 @@ from edgec.errors import BackendError, OptionError
 from edgec.ir.files import contained_file, read_text
 from edgec.output_dir import PRODUCER
 
-PROGRAM_FORMAT = 1
+PROGRAM_FORMAT = 2  # written; format 1 (self-contained ONNX files, segments/) is read too
+READ_FORMATS = (1, 2)
 
 
 # program.json, report.json and quantization.json are small; refuse anything much larger.
@@ -106,8 +110,11 @@ def _load_version(path: Path) -> Artifact:
         raise BackendError(f"{path} is not an edgec artifact (no program.json)")
     program_file = contained_file(path, "program.json", "program.json", BackendError)
     program = _read_json(program_file)
-    if isinstance(program, dict) and program.get("format") != PROGRAM_FORMAT:
-        raise BackendError(f"{program_file}: format {program.get('format')!r}, expected {PROGRAM_FORMAT}")
+    if isinstance(program, dict) and program.get("format") not in READ_FORMATS:
+        raise BackendError(
+            f"{program_file}: format {program.get('format')!r}; this edgec reads formats "
+            f"{', '.join(map(str, READ_FORMATS))} (a newer edgec wrote it, or it was changed: compile the model again)"
+        )
     program = validate(program, PROGRAM, str(program_file))
     report: dict[str, Any] = {}
     if os.path.lexists(path / "report.json"):
@@ -120,7 +127,20 @@ def _load_version(path: Path) -> Artifact:
             art.file(field)
     for i, entry in enumerate(program.get("segments", ())):
         contained_file(path, entry["file"], f"program.json field 'segments[{i}].file'", BackendError)
+    if program.get("weights") is not None:
+        _check_weights(path, program["weights"])
     return art
+
+
+def _check_weights(path: Path, weights: Mapping[str, Any]) -> None:
+    """The shared data file is there and whole (each tensor's bounds are checked when a model loads)."""
+    data = contained_file(path, weights["file"], "program.json field 'weights.file'", BackendError)
+    size = data.stat().st_size
+    if size != weights["bytes"]:
+        raise BackendError(
+            f"{data}: {size} bytes, program.json says {weights['bytes']}: the artifact's shared weights "
+            "are incomplete or were changed (copy the whole artifact again, or compile again)"
+        )
 
 
 def write_program(out_dir: Path, backend: str, **fields: Any) -> dict[str, Any]:

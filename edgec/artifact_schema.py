@@ -163,6 +163,16 @@ SEGMENT = record(
     }
 )
 
+# The data file the artifact's ONNX files share (edgec.ir.SharedWeights).
+WEIGHTS = record(
+    {
+        "file": Field(nonempty_string, required=True),
+        "bytes": Field(integer(minimum=0), required=True),
+        "tensors": Field(integer(minimum=0)),
+        "references": Field(integer(minimum=0)),
+    }
+)
+
 # Fields holding a path inside the artifact (each checked for containment on load).
 PROGRAM_PATH_FIELDS = ("model", "optimized_float", "quantized_model", "quantization")
 
@@ -179,6 +189,7 @@ PROGRAM: dict[str, Field] = {
     "optimized_float": Field(optional(nonempty_string)),
     "quantized_model": Field(optional(nonempty_string)),
     "quantization": Field(optional(nonempty_string)),
+    "weights": Field(optional(WEIGHTS)),
 }
 
 _SECTION = optional(map_of(lambda v: None))  # an object of anything (printed as is)

@@ -69,6 +69,7 @@ ARTIFACT_FILES = frozenset(
         "quantized.onnx",
         "quantized.onnx.data",
         "quantization.json",
+        "weights.data",
         "layers.csv",
         "trace.json",
         "segments",
@@ -159,11 +160,11 @@ def _not_an_artifact(directory: Path, entries: list[str]) -> str | None:
         program = json.loads(program_file.read_text())
     except (OSError, UnicodeDecodeError, json.JSONDecodeError):
         return "program.json is not edgec's"
-    from edgec.artifact import PROGRAM_FORMAT
+    from edgec.artifact import READ_FORMATS
 
     if (
         not isinstance(program, dict)
-        or program.get("format") != PROGRAM_FORMAT
+        or program.get("format") not in READ_FORMATS
         or not isinstance(program.get("backend"), str)
         or program.get("producer", PRODUCER) != PRODUCER
     ):

@@ -5,6 +5,8 @@ onnxruntime session factory, output comparison and the graph helpers all of edge
 - ``verify``: ``verify_structure``
 - ``save``: ``save_model``, ``save_proto``, ``model_to_proto`` / ``model_to_bytes``,
   ``skeleton``, ``PROTOBUF_SAFE_BYTES``
+- ``shared_data``: ``SharedWeights`` (ONNX files in one directory sharing one data file,
+  each distinct tensor once), ``WeightsSummary``, ``WEIGHTS_FILE``
 - ``ort``: ``session`` (every onnxruntime session), ``oracle_session`` (a QDQ model run
   exactly as written), ``run_model``, ``random_inputs``
 - ``compare``: ``compare_outputs``, ``compare_models``
@@ -73,6 +75,7 @@ from edgec.ir.save import (
     skeleton,
 )
 from edgec.ir.shapes import dynamic_inputs, named_dims, parse_input_shapes, set_input_shapes, static_input_shapes
+from edgec.ir.shared_data import WEIGHTS_FILE, SharedWeights, WeightsSummary
 from edgec.ir.verify import verify_structure
 
 # onnx_ir logs warnings (and whole tracebacks) about the models it is given: edgec reports
@@ -91,6 +94,9 @@ __all__ = [
     "PROTOBUF_SAFE_BYTES",
     "SKELETON_KEEP_BYTES",
     "SUPPLIED_BY_NAME",
+    "WEIGHTS_FILE",
+    "SharedWeights",
+    "WeightsSummary",
     "Comparison",
     "ModelSource",
     "Namer",

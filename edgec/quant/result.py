@@ -176,14 +176,21 @@ class QuantizationResult:
                 row.update(cosine=None, sqnr_db=None)
         return rows
 
-    def save(self, directory: Any) -> dict[str, str]:
-        """Write ``quantized.onnx`` and ``quantization.json``; return their program.json fields."""
+    def save(self, directory: Any, weights: Any = None) -> dict[str, str]:
+        """Write ``quantized.onnx`` and ``quantization.json``; return their program.json fields.
+
+        ``weights``: the artifact's :class:`edgec.ir.SharedWeights`, where the QDQ model's large
+        tensors go (the float ones it shares with the float model stored once); None: inline.
+        """
         from pathlib import Path
 
         from edgec import ir as eir
 
         directory = Path(directory)
-        eir.save_proto(self.qdq, directory / "quantized.onnx")
+        if weights is None:
+            eir.save_proto(self.qdq, directory / "quantized.onnx")
+        else:
+            weights.save(self.qdq, "quantized.onnx")
         data = {
             "params": self.params.to_json(),
             "summary": self.report(),

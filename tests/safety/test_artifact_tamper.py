@@ -107,7 +107,7 @@ COMMON: dict[str, tuple[Tamper, tuple[str, ...]]] = {
     "program_deep_nesting": (write("[" * 100_000 + "]" * 100_000, P), ("program.json",)),
     "format_missing": (setting(P, "format!", None), ("program.json", "format None")),
     "format_string": (setting(P, "format", "1"), ("program.json", "format '1'")),
-    "format_2": (setting(P, "format", 2), ("program.json", "format 2")),
+    "format_3": (setting(P, "format", 3), ("program.json", "format 3", "reads formats 1, 2")),
     "backend_missing": (setting(P, "backend!", None), ("program.json", "backend is missing")),
     "backend_int": (setting(P, "backend", 5), ("program.json", "backend must be a string")),
     "backend_empty": (setting(P, "backend", ""), ("program.json", "backend must not be empty")),
@@ -150,7 +150,7 @@ X5_ONLY: dict[str, tuple[Tamper, tuple[str, ...]]] = {
     "segment_file_dotdot": (setting(P, "segments.0.file", "../outside/evil.onnx"), ("segments[0].file", "'..'")),
     "segment_file_absolute": (setting(P, "segments.0.file", EVIL_MODEL), ("segments[0].file", "absolute")),
     "segment_file_symlink_outside": (
-        symlink("segments/000_bpu.onnx", lambda o: o / "evil.onnx"),
+        symlink("segment_000_bpu.onnx", lambda o: o / "evil.onnx"),
         ("segments[0].file", "outside the artifact"),
     ),
     "inputs_shape_differs": (setting(P, "inputs", {"x": [1, 3, 9, 8]}), ("program.json inputs", "differ")),

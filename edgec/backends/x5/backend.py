@@ -6,7 +6,9 @@ it with :mod:`edgec.backends.x5.cost` and writes the artifact:
 - ``model.onnx``: the float model after ISU and partitioning (graph inputs and outputs as
   in the original model), each node annotated ``edgec.unit`` / ``edgec.segment``; program.json
   names it for both roles, ``model`` and ``optimized_float`` (one file per distinct graph);
-- ``segments/NNN_<unit>.onnx``: one model per segment, what ``load`` runs;
+- ``segment_NNN_<unit>.onnx``: one model per segment, what ``load`` runs;
+- ``weights.data``: the tensors of 1 KiB and more of every ONNX file of the artifact, each
+  distinct tensor once (ONNX external data; program.json's ``weights`` gives its size);
 - ``program.json``: segments, dtype, predicted latency;
 - ``layers.csv``: per op name, op type, unit, MACs, cycles, share, utilisation, bytes;
 - ``trace.json``: the timeline (Chrome trace format, opens in Perfetto);
@@ -245,9 +247,14 @@ class X5Backend:
         latency_ms = estimate.latency_s * 1e3
 
         # The float graph, annotated: quantization is kept apart (quantized.onnx, quantization.json).
-        eir.save_model(model, out_dir / MODEL_FILE)
-        segments = SegmentedProgram(model, partition).save(out_dir)
-        quant_files = quant.save(out_dir) if quant is not None else {}
+        # Every ONNX file shares one data file, each distinct tensor stored once.
+        proto = eir.model_to_proto(model)
+        with eir.SharedWeights(out_dir) as weights:
+            weights.save(proto, MODEL_FILE)
+            segments = SegmentedProgram(model, partition, proto).save(out_dir, weights)
+            del proto
+            quant_files = quant.save(out_dir, weights) if quant is not None else {}
+        shared = {"weights": weights.summary().to_json()} if weights.written else {}
         inputs = value_shapes(v for v in model.graph.inputs if not v.is_initializer())
         outputs = value_shapes(model.graph.outputs)
         write_program(
@@ -266,6 +273,7 @@ class X5Backend:
             model=MODEL_FILE,
             optimized_float=MODEL_FILE,
             **quant_files,
+            **shared,
         )
         write_layers_csv(out_dir / "layers.csv", estimate)
         write_trace(out_dir / "trace.json", estimate)

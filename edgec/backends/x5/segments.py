@@ -12,9 +12,11 @@ How a segment runs is pluggable: a *runner* is any callable
 onnxruntime in float; a later runner replaces the BPU segments with integer emulation
 (``run(inputs, runner={"bpu": emulator, "cpu": OrtRunner()})``).
 
-On disk (an artifact directory) the segments are ``segments/NNN_<unit>.onnx``;
+On disk (an artifact directory) the segments are ``segment_NNN_<unit>.onnx`` at its root,
+their large tensors in the artifact's one shared data file (:class:`edgec.ir.SharedWeights`);
 :func:`program_segments` gives the entries ``program.json`` lists, and
-:meth:`SegmentedProgram.load` opens them again.
+:meth:`SegmentedProgram.load` opens them again (also an earlier edgec's ``segments/`` files,
+which hold their data inline).
 """
 
 from __future__ import annotations
@@ -24,7 +26,7 @@ import time
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
-from typing import Any, Protocol
+from typing import TYPE_CHECKING, Any, Protocol
 
 import numpy as np
 import onnx
@@ -33,12 +35,13 @@ import onnx_ir as ir
 from edgec.errors import BackendError
 from edgec.placement import PartitionResult
 
-SEGMENT_DIR = "segments"
+if TYPE_CHECKING:
+    from edgec.ir import SharedWeights
 
 
 def segment_file(index: int, unit: str) -> str:
-    """The path of a segment's model inside an artifact directory."""
-    return f"{SEGMENT_DIR}/{index:03d}_{unit}.onnx"
+    """The file of a segment's model in an artifact directory (at its root, beside the shared data file)."""
+    return f"segment_{index:03d}_{unit}.onnx"
 
 
 def program_segments(partition: PartitionResult) -> list[dict[str, Any]]:
@@ -106,10 +109,11 @@ Runners = SegmentRunner | Mapping[str, SegmentRunner]
 class SegmentedProgram:
     """A partitioned model as segment models run in order; see the module docstring."""
 
-    def __init__(self, model: ir.Model, partition: PartitionResult) -> None:
+    def __init__(self, model: ir.Model, partition: PartitionResult, proto: onnx.ModelProto | None = None) -> None:
+        """``proto``: ``model`` as a ModelProto when the caller has it already (else it is made here)."""
         from edgec import ir as eir
 
-        proto = eir.model_to_proto(model)
+        proto = eir.model_to_proto(model) if proto is None else proto
         values = _typed_values(model, proto)
         graph_inputs = [v.name for v in model.graph.inputs if not v.is_initializer()]
         graph_outputs = [v.name for v in model.graph.outputs]
@@ -188,15 +192,17 @@ class SegmentedProgram:
 
     # ------------------------------------------------------------------ files
 
-    def save(self, directory: str | os.PathLike) -> list[dict[str, Any]]:
-        """Write each segment to ``directory/segments/``; return the program.json entries."""
+    def save(self, directory: str | os.PathLike, weights: SharedWeights | None = None) -> list[dict[str, Any]]:
+        """Write each segment into ``directory``, its large tensors in ``weights`` (an
+        :class:`edgec.ir.SharedWeights` of that directory; None: one made and closed here);
+        return the program.json entries."""
         from edgec import ir as eir
 
-        directory = Path(directory)
-        (directory / SEGMENT_DIR).mkdir(parents=True, exist_ok=True)
+        own = weights is None
+        store = eir.SharedWeights(directory) if own else weights
         entries = []
         for s in self.segments:
-            eir.save_proto(s.proto, directory / s.file)
+            store.save(s.proto, s.file)
             entries.append(
                 {
                     "index": s.index,
@@ -207,6 +213,8 @@ class SegmentedProgram:
                     "outputs": list(s.output_names),
                 }
             )
+        if own:
+            store.close()
         return entries
 
     @classmethod

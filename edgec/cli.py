@@ -334,12 +334,17 @@ def check(
 @click.option("--json", "as_json", is_flag=True, help="Print the summary as JSON.")
 @click.pass_context
 def inspect(ctx: click.Context, model: str, as_json: bool) -> None:
-    """Summarise MODEL: inputs/outputs, op histogram, tensor ranks, parameters, MACs."""
+    """Summarise MODEL (a file, zoo:NAME, or an artifact directory: its model.onnx): inputs/outputs,
+    op histogram, tensor ranks, parameters, MACs."""
     from edgec import analysis
     from edgec import ir as eir
+    from edgec.artifact import load_artifact
 
     with _Status() as status:
-        loaded = eir.infer_shapes(eir.load_model(resolve_model(model, status)))
+        path = resolve_model(model, status)
+        if path.is_dir():
+            path = load_artifact(path).model_path
+        loaded = eir.infer_shapes(eir.load_model(path))
         summary = analysis.model_summary(loaded)
     if as_json:
         click.echo(json.dumps(summary, indent=2))

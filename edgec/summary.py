@@ -16,7 +16,7 @@ def summary_table(artifact: Artifact, output: Path) -> Table:
     report = artifact.report
     table = Table(title=f"{report.get('model')} -> {report.get('target')}", show_header=False)
     size = sum(f.stat().st_size for f in Path(artifact.path).rglob("*") if f.is_file())
-    table.add_row("artifact", f"{output} ({human('bytes', size)})")
+    table.add_row("artifact", f"{output} ({human('bytes', size)}{_weights_text(artifact.program.get('weights'))})")
     if report.get("latency_ms") is not None:
         band = band_text(report["latency_ms"], report.get("latency_band"))
         table.add_row("latency", f"{report['latency_ms']:.3f} ms{band} ({report.get('fps') or 0:.1f} FPS)")
@@ -47,6 +47,16 @@ def summary_table(artifact: Artifact, output: Path) -> Table:
             + " in onnxruntime on random inputs",
         )
     return table
+
+
+def _weights_text(weights: dict[str, Any] | None) -> str:
+    """How the artifact's ONNX files share their tensors, for the size row."""
+    if not weights:
+        return ""
+    return (
+        f"; {weights['file']} {human('bytes', weights['bytes'])}: {weights.get('tensors', '?')} distinct tensors, "
+        f"each stored once for its {weights.get('references', '?')} uses in the ONNX files"
+    )
 
 
 def quantization_items(quant: dict[str, Any]) -> list[tuple[str, Any]]:

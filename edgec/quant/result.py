@@ -6,13 +6,16 @@ from __future__ import annotations
 import json
 import math
 from dataclasses import asdict, dataclass, field
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import onnx
 
 from edgec.ir import json_default
 from edgec.quant.holdout import MIN_TOTAL, RULE
 from edgec.quant.params import QuantParams
+
+if TYPE_CHECKING:
+    from edgec.ir import SharedWeights
 
 __all__ = ["NodeAccuracy", "QuantWarning", "QuantizationResult", "RANDOM_ACCURACY_REASON", "in_sample_reason"]
 
@@ -176,7 +179,7 @@ class QuantizationResult:
                 row.update(cosine=None, sqnr_db=None)
         return rows
 
-    def save(self, directory: Any, weights: Any = None) -> dict[str, str]:
+    def save(self, directory: Any, weights: SharedWeights | None = None) -> dict[str, str]:
         """Write ``quantized.onnx`` and ``quantization.json``; return their program.json fields.
 
         ``weights``: the artifact's :class:`edgec.ir.SharedWeights`, where the QDQ model's large

@@ -252,7 +252,7 @@ class X5Backend:
         with eir.SharedWeights(out_dir) as weights:
             weights.save(proto, MODEL_FILE)
             segments = SegmentedProgram(model, partition, proto).save(out_dir, weights)
-            del proto
+            del proto  # not needed past here: free it before the QDQ model is written
             quant_files = quant.save(out_dir, weights) if quant is not None else {}
         shared = {"weights": weights.summary().to_json()} if weights.written else {}
         inputs = value_shapes(v for v in model.graph.inputs if not v.is_initializer())

@@ -111,20 +111,12 @@ class _Status:
             return
         import time
 
-        from rich.progress_bar import ProgressBar
+        from edgec.progress import progress_line
 
         now = time.monotonic()
         if done == 0 or what not in self._started:
             self._started[what] = now
-        elapsed = int(now - self._started[what])
-        line = Table.grid(padding=(0, 1))
-        line.add_row(
-            f"{self._message}: {what}",
-            ProgressBar(total=total, completed=done, width=30, pulse=total is None),
-            f"{done}/{total if total is not None else '?'}",
-            f"{elapsed // 60}:{elapsed % 60:02d}",
-        )
-        self._status.update(line)
+        self._status.update(progress_line(f"{self._message}: {what}", done, total, now - self._started[what]))
 
     def __exit__(self, *exc) -> None:
         if self._status is not None:

@@ -40,7 +40,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import multiprocessing as mp
 import os
 import re
 import time
@@ -51,6 +50,8 @@ os.environ.setdefault("MUJOCO_GL", "egl")
 os.environ.setdefault("OMP_NUM_THREADS", "1")
 
 import numpy as np
+
+from edgec.sweep import add_executor_arguments
 
 PERIOD_S = 0.02  # gym-aloha's control period (50 Hz), the demonstrations' rate
 T3_S = 0.001
@@ -238,34 +239,52 @@ def run_episode(scn: Scenario, seed: int, cfg: dict, plot: str | None = None) ->
     return res
 
 
-def _job(args):
-    scn_dict, seed, cfg, plot = args
-    return run_episode(Scenario(**scn_dict), seed, cfg, plot)
+def episode_job(scenario: dict, cfg: dict, plot: str | None = None, seed: int = 0) -> dict:
+    """One episode as an :mod:`edgec.sweep` job: a function of the scenario, the config and
+    the seed only (a worker keeps its sessions and simulator between episodes)."""
+    return run_episode(Scenario(**scenario), seed, cfg, plot)
 
 
-def run_jobs(jobs: list, workers: int):
-    """Each job's episode result, as they finish: in ``workers`` spawned processes (each
-    keeps its sessions and simulator between episodes), or here when ``workers`` <= 1."""
-    if workers <= 1:
-        for job in jobs:
-            yield _job(job)
-        return
-    with mp.get_context("spawn").Pool(workers) as pool:
-        yield from pool.imap_unordered(_job, jobs)
+def episode_jobs(scns: list[Scenario], seeds: list[int], cfg: dict, plot_dir: Path | None = None) -> list:
+    """One job per (seed, scenario), seed-major (a cut run still compares the scenarios on the
+    same seeds); with ``plot_dir``, the first seed's episodes also plot their chunks there."""
+    from edgec.sweep import Job
+
+    jobs = []
+    for seed in seeds:
+        for scn in scns:
+            slug = re.sub(r"[^A-Za-z0-9]+", "_", scn.name).strip("_")
+            plot = str(plot_dir / f"chunks_{slug}.png") if plot_dir is not None and seed == seeds[0] else None
+            jobs.append(Job(episode_job, {"scenario": scn.to_dict(), "cfg": cfg, "plot": plot}, seed))
+    return jobs
 
 
-def run_and_log(jobs: list, workers: int, path: Path, label) -> list[dict]:
-    """Run ``jobs`` (:func:`run_jobs`), writing each result to the JSON-lines file ``path``
-    as it finishes and printing ``label(result)`` with the elapsed time; returns them."""
-    t0 = time.perf_counter()
-    results = []
-    with open(path, "w") as log:
-        for res in run_jobs(jobs, workers):
-            results.append(res)
-            log.write(json.dumps(res) + "\n")
-            log.flush()
-            print(f"[{time.perf_counter() - t0:6.1f} s] {label(res)}: max reward {res['max_reward']:.0f}", flush=True)
-    return results
+def run_episodes(jobs: list, args: argparse.Namespace, path: Path, label) -> list[dict]:
+    """Run ``jobs`` on the executor of ``args`` (``--executor``, ``--workers``, ``--address``),
+    recording each episode in the JSON-lines file ``path`` as it finishes (``--resume``: the
+    episodes already there are kept and not run again) and printing ``label(result)``;
+    returns the episodes that ran to the end (a failed one is recorded with its error)."""
+    from edgec.sweep import executor_from_args, run_sweep
+
+    if not args.resume and path.exists():
+        path.unlink()
+    with executor_from_args(args) as executor:
+        sweep = run_sweep(jobs, path, executor, describe=label)
+    print(
+        f"{sweep.ran} episodes run, {sweep.skipped} already in {path.name}, {len(sweep.failures)} failed, "
+        f"{sweep.retried} run again after a worker died; {sweep.seconds:.1f} s ({executor.name} executor)",
+        flush=True,
+    )
+    for failure in sweep.failures:
+        print(f"  failed: {failure['job_params']['scenario']['name']} seed {failure['seed']}: {failure['job_error']}")
+    return sweep.results
+
+
+def describe_episode(res: dict) -> str:
+    return (
+        f"{res['scenario']:<18} seed {res['seed']}: max reward {res['max_reward']:.0f}, "
+        f"{res['steps']} steps, {res['wall_s']:.1f} s"
+    )
 
 
 # ----------------------------------------------------------------------------- summary
@@ -377,20 +396,22 @@ def add_episode_args(ap: argparse.ArgumentParser, *, seed: int, episodes: int, s
     ap.add_argument("--episodes", type=int, default=episodes)
     ap.add_argument("--steps", type=int, default=steps, help="control steps per episode")
     ap.add_argument("--x5-runner", choices=("qdq", "intsim"), default="intsim")
-    ap.add_argument("--workers", type=int, default=1)
     ap.add_argument(
         "--data",
         default=None,
         help="the demonstrations (their meta.json gives the render settings; default examples/aloha/data/TASK)",
     )
+    ap.add_argument("--resume", action="store_true", help="keep the episodes of OUT/episodes.jsonl, run the rest")
+    add_executor_arguments(ap)
     ap.add_argument("--out", required=True)
 
 
 def episode_config(args: argparse.Namespace, m: float, plot_dims: list[int] | None = None) -> dict:
-    """What :func:`run_episode` needs besides the scenario and the seed."""
+    """What :func:`run_episode` needs besides the scenario and the seed (paths absolute: a
+    worker of another executor may run elsewhere)."""
     return {
         "task": args.task,
-        "artifact": str(args.artifact),
+        "artifact": str(Path(args.artifact).resolve()),
         "x5_runner": args.x5_runner,
         "steps": args.steps,
         "m": m,
@@ -428,7 +449,6 @@ def main(argv=None) -> int:
         default=[7, 8, 9, 13],
         help="action dims in the chunk plots (default: right arm waist, shoulder, elbow, gripper)",
     )
-    ap.add_argument("--resume", action="store_true")
     args = ap.parse_args(argv)
 
     out = Path(args.out)
@@ -445,41 +465,14 @@ def main(argv=None) -> int:
     scns = with_m(scenarios(trained_s, paper_s, paper_source, args.scenarios), args.m, args.m_for)
     cfg = episode_config(args, args.m, args.plot_dims)
     seeds = list(range(args.seed, args.seed + args.episodes))
-    ep_path = out / "episodes.jsonl"
-    done: list[dict] = []
-    if args.resume and ep_path.is_file():
-        done = [json.loads(line) for line in ep_path.read_text().splitlines() if line.strip()]
-    elif ep_path.exists():
-        ep_path.unlink()
-    have = {(e["scenario"], e["seed"]) for e in done}
-    jobs = []
-    for seed in seeds:  # seed-major: a cut run still compares the scenarios on the same seeds
-        for scn in scns:
-            if (scn.name, seed) in have:
-                continue
-            slug = re.sub(r"[^A-Za-z0-9]+", "_", scn.name).strip("_")
-            plot = str(out / f"chunks_{slug}.png") if seed == seeds[0] else None
-            jobs.append((scn.to_dict(), seed, cfg, plot))
+    jobs = episode_jobs(scns, seeds, cfg, out.resolve())
     print(
-        f"{len(jobs)} episodes to run ({len(scns)} scenarios x {len(seeds)} seeds, "
-        f"{len(have)} done); trained-model latency {trained_s:.4f} s, paper-size {paper_s}",
+        f"{len(jobs)} episodes ({len(scns)} scenarios x {len(seeds)} seeds); "
+        f"trained-model latency {trained_s:.4f} s, paper-size {paper_s}",
         flush=True,
     )
     t0 = time.perf_counter()
-    with open(ep_path, "a") as log:
-
-        def record(res):
-            done.append(res)
-            log.write(json.dumps(res) + "\n")
-            log.flush()
-            print(
-                f"[{time.perf_counter() - t0:7.1f} s] {res['scenario']:<18} seed {res['seed']}: "
-                f"max reward {res['max_reward']:.0f}, {res['steps']} steps, {res['wall_s']:.1f} s",
-                flush=True,
-            )
-
-        for res in run_jobs(jobs, args.workers):
-            record(res)
+    done = run_episodes(jobs, args, out / "episodes.jsonl", describe_episode)
     rows = summarize(done, scns, args.task)
     result = {
         "task": args.task,

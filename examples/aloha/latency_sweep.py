@@ -20,7 +20,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from evaluate import REWARD_NAMES, X5_T1, Scenario, add_episode_args, episode_config, run_and_log
+from evaluate import REWARD_NAMES, X5_T1, Scenario, add_episode_args, episode_config, episode_job, run_episodes
+
+from edgec.sweep import Job
 
 
 def plot(rows: list[dict], task: str, scheduler: str, path: Path) -> None:
@@ -56,10 +58,15 @@ def main(argv=None) -> int:
     cfg = episode_config(args, args.m)
     seeds = list(range(args.seed, args.seed + args.episodes))
     scns = [Scenario(f"X5 {args.scheduler} t2={t2:g}", "X5", args.scheduler, X5_T1, t2, "sweep") for t2 in args.t2]
-    jobs = [(s.to_dict(), seed, cfg, None) for s in scns for seed in seeds]
+    jobs = [Job(episode_job, {"scenario": s.to_dict(), "cfg": cfg}, seed) for s in scns for seed in seeds]
     print(f"{len(jobs)} episodes ({len(scns)} latencies x {len(seeds)} seeds)", flush=True)
     t0 = time.perf_counter()
-    results = run_and_log(jobs, args.workers, out / "episodes.jsonl", lambda r: f"{r['scenario']} seed {r['seed']}")
+    results = run_episodes(
+        jobs,
+        args,
+        out / "episodes.jsonl",
+        lambda r: f"{r['scenario']} seed {r['seed']}: max reward {r['max_reward']:.0f}",
+    )
     names = REWARD_NAMES[args.task]
     rows = []
     for scn in scns:

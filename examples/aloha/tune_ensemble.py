@@ -27,7 +27,9 @@ import time
 from pathlib import Path
 
 import numpy as np
-from evaluate import add_episode_args, artifact_latency, episode_config, run_and_log, scenarios
+from evaluate import add_episode_args, artifact_latency, episode_config, episode_job, run_episodes, scenarios
+
+from edgec.sweep import Job
 
 
 def main(argv=None) -> int:
@@ -52,10 +54,19 @@ def main(argv=None) -> int:
         )
     scn = found[0]
     seeds = list(range(args.seed, args.seed + args.episodes))
-    jobs = [(scn.to_dict(), seed, episode_config(args, m), None) for m in args.m for seed in seeds]
+    jobs = [
+        Job(episode_job, {"scenario": scn.to_dict(), "cfg": episode_config(args, m)}, seed)
+        for m in args.m
+        for seed in seeds
+    ]
     print(f"{len(jobs)} episodes ({len(args.m)} values of m x {len(seeds)} seeds)", flush=True)
     t0 = time.perf_counter()
-    results = run_and_log(jobs, args.workers, out / "episodes.jsonl", lambda r: f"m {r['m']:<6g} seed {r['seed']}")
+    results = run_episodes(
+        jobs,
+        args,
+        out / "episodes.jsonl",
+        lambda r: f"m {r['m']:<6g} seed {r['seed']}: max reward {r['max_reward']:.0f}",
+    )
     rows = []
     for m in args.m:
         eps = sorted((r for r in results if r["m"] == m), key=lambda r: r["seed"])

@@ -99,7 +99,9 @@ def table(rows: Iterable[dict[str, Any]]) -> str:
                 *(_cell(result[c]) for c in CHECKS),
             )
         )
-    widths = [max(len(h), *(len(line[i]) for line in lines if len(line) == len(header))) for i, h in enumerate(header)]
+    widths = [
+        max([len(h), *(len(line[i]) for line in lines if len(line) == len(header))]) for i, h in enumerate(header)
+    ]
     out = ["  ".join(h.ljust(w) for h, w in zip(header, widths))]
     for line in lines:
         out.append("  ".join(c.ljust(w) for c, w in zip(line, widths)) if len(line) == len(header) else "  ".join(line))

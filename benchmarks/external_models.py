@@ -28,9 +28,12 @@ dynamo fails; LeRobot ACT in both; ``--exporter both`` for every model):
 
 Images are uniform in [0, 1], other float inputs N(0, 1), integer inputs (a diffusion
 timestep) uniform below their bound. Each model compiles in its own process under
-``--timeout`` seconds (default 1800), one at a time, smallest first. JSON lines go to stdout,
-the table of :func:`corpus_checks.table` to stderr at the end (``--table FILE`` prints the
-table of a saved run). ``--disable isu`` compiles without ISU only (no comparison build).
+``--timeout`` seconds (default 1800), one at a time, smallest first, or, as an
+:mod:`edgec.sweep` with one model per job, ``--workers N`` at a time (``--executor ray
+--address auto``: on a Ray cluster). JSON lines go to stdout as the rows finish (and to
+``--results FILE``, from which a second run resumes), the table of
+:func:`corpus_checks.table` to stderr at the end (``--table FILE`` prints the table of a
+saved run). ``--disable isu`` compiles without ISU only (no comparison build).
 
     PYTHONPATH=. python benchmarks/external_models.py --cache /tmp/edgec-corpus > corpus.jsonl
     PYTHONPATH=. python benchmarks/external_models.py --models timm_vit_tiny --exporter torchscript
@@ -267,9 +270,33 @@ def _rows_to_run(models: list[str], exporter: str) -> list[tuple[str, str]]:
     return [(m, kind) for m in models for kind in kinds]
 
 
+def row_job(
+    model: str, exporter: str, cache: str, out: str, disable: list[str], no_compare: bool, timeout: float, seed: int = 0
+) -> dict[str, Any]:
+    """One row as an :mod:`edgec.sweep` job: :func:`measure` in its own process (``--one``) under
+    ``timeout`` seconds; the row, or a row with the ``error`` that stopped it."""
+    command = [sys.executable, str(Path(__file__).resolve()), "--one", "--models", model, "--cache", cache]
+    command += ["--out", out, "--exporter", exporter] + [f"--disable={d}" for d in disable]
+    command += ["--no-compare"] if no_compare else []
+    start = time.perf_counter()
+    try:
+        done = subprocess.run(command, check=False, capture_output=True, text=True, timeout=timeout)
+        lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
+        if done.returncode == 0 and lines:
+            return json.loads(lines[-1])
+        tail = (done.stderr.strip().splitlines() or ["no output"])[-1]
+        row = {"model": model, "exporter": exporter, "error": tail[:500]}
+    except subprocess.TimeoutExpired:
+        row = {"model": model, "exporter": exporter, "error": f"timed out after {timeout:.0f} s"}
+    row["seconds"] = round(time.perf_counter() - start, 1)
+    return row
+
+
 def main(argv: list[str] | None = None) -> int:
     import corpus
     from corpus_checks import read_rows, table
+
+    from edgec.sweep import Job, add_executor_arguments, executor_from_args, run_sweep
 
     parser = argparse.ArgumentParser(description=__doc__.split("\n", 1)[0])
     parser.add_argument("--models", nargs="*", default=list(corpus.MODELS), help="corpus names (default: all)")
@@ -285,7 +312,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--no-compare", action="store_true", help="skip the no-ISU build and onnxruntime's quantizer")
     parser.add_argument("--timeout", type=float, default=1800, help="seconds per row (export + compiles)")
     parser.add_argument("--table", type=Path, nargs="+", metavar="JSONL", help="print the table of saved runs")
+    parser.add_argument(
+        "--results", type=Path, help="also record the rows in this JSON-lines file; a second run resumes from it"
+    )
     parser.add_argument("--one", action="store_true", help=argparse.SUPPRESS)  # the child process
+    add_executor_arguments(parser)
     args = parser.parse_args(argv)
     if args.table:
         print(table(row for path in args.table for row in read_rows(path)))
@@ -307,28 +338,34 @@ def main(argv: list[str] | None = None) -> int:
     unknown = [m for m in args.models if m not in corpus.MODELS]
     if unknown:
         parser.error(f"unknown models {unknown}; known: {list(corpus.MODELS)}")
-    rows: list[dict[str, Any]] = []
-    for name, kind in _rows_to_run(args.models, args.exporter):
-        command = [sys.executable, __file__, "--one", "--models", name, "--cache", str(args.cache)]
-        command += ["--out", str(out_root), "--exporter", kind] + [f"--disable={d}" for d in args.disable]
-        command += ["--no-compare"] if args.no_compare else []
-        start = time.perf_counter()
-        try:
-            done = subprocess.run(command, check=False, capture_output=True, text=True, timeout=args.timeout)
-            lines = [line for line in done.stdout.splitlines() if line.startswith("{")]
-            if done.returncode == 0 and lines:
-                row = json.loads(lines[-1])
-            else:
-                tail = (done.stderr.strip().splitlines() or ["no output"])[-1]
-                row = {"model": name, "exporter": kind, "error": tail[:500]}
-        except subprocess.TimeoutExpired:
-            row = {"model": name, "exporter": kind, "error": f"timed out after {args.timeout:.0f} s"}
-        if "error" in row:
-            row["seconds"] = round(time.perf_counter() - start, 1)
-        rows.append(row)
-        print(json.dumps(row), flush=True)
+    common = {
+        "cache": str(args.cache.resolve()),
+        "out": str(out_root.resolve()),
+        "disable": args.disable,
+        "no_compare": args.no_compare,
+        "timeout": args.timeout,
+    }
+    jobs = [
+        Job(row_job, {"model": name, "exporter": kind, **common})
+        for name, kind in _rows_to_run(args.models, args.exporter)
+    ]
+
+    def emit(record: dict[str, Any]) -> None:  # stdout: the rows, as before
+        print(json.dumps({k: v for k, v in record.items() if k != "job_id"}), flush=True)
+
+    with executor_from_args(args) as executor:
+        sweep = run_sweep(
+            jobs,
+            args.results,
+            executor,
+            on_record=emit,
+            describe=lambda r: f"{r['model']} ({r['exporter']})" + (f": {r['error']}" if "error" in r else ""),
+            log=sys.stderr,
+            label="corpus",
+        )
+    rows = [{k: v for k, v in r.items() if k != "job_id"} for r in sweep.records]
     print(table(rows), file=sys.stderr)
-    return 1 if any("error" in row for row in rows) else 0
+    return 1 if sweep.failures or any("error" in row for row in rows) else 0
 
 
 if __name__ == "__main__":

@@ -10,6 +10,7 @@ ISU and quantized by onnxruntime, as the benchmark does for the full-size models
 
 from __future__ import annotations
 
+import json
 import math
 import sys
 from pathlib import Path
@@ -268,3 +269,21 @@ def test_checks_and_table():
     text = corpus_checks.table([good, bad, {"model": "x", "exporter": "dynamo", "error": "boom"}])
     assert "timm_vit_tiny" in text and "error: boom" in text
     assert text.splitlines()[-1] == "passed: placement 1/2, latency 1/1, vs_ort 1/1, vs_no_isu 1/2"
+
+
+def test_rows_are_a_sweep_that_resumes(tmp_path, capsys):
+    """main() runs one row per job, prints each row on stdout and records it in --results; a
+    second run finds them there and runs none (rows cut short by --timeout: cheap, still rows)."""
+    results = tmp_path / "rows.jsonl"
+    argv = ["--models", "mha_policy_batchfirst", "temporal_conv_policy", "--cache", str(tmp_path)]
+    argv += ["--timeout", "0.01", "--results", str(results)]
+    assert external_models.main(argv) == 1  # rows with an error
+    printed = [json.loads(line) for line in capsys.readouterr().out.splitlines()]
+    assert [(r["model"], r["error"]) for r in printed] == [
+        ("mha_policy_batchfirst", "timed out after 0 s"),
+        ("temporal_conv_policy", "timed out after 0 s"),
+    ]
+    recorded = [json.loads(line) for line in results.read_text().splitlines()]
+    assert [{k: v for k, v in r.items() if k != "job_id"} for r in recorded] == printed
+    assert external_models.main(argv) == 1
+    assert capsys.readouterr().out == "" and len(results.read_text().splitlines()) == 2

@@ -2,14 +2,15 @@
 
 The bar is :func:`edgec.progress.progress_line`, the line ``edgec compile`` draws; it is
 drawn only when stderr is a terminal. Each finished job prints a line (``[elapsed s
-done/total] message``) on stdout, above the bar on a terminal, so a log file gets the
-lines and no bar.
+done/total] message``) on ``log`` (default: stdout), above the bar on a
+terminal, so a log file gets the lines and no bar.
 """
 
 from __future__ import annotations
 
 import sys
 import time
+from typing import TextIO
 
 from rich.console import Console
 from rich.live import Live
@@ -22,10 +23,13 @@ __all__ = ["JobProgress"]
 class JobProgress:
     """``total`` jobs, ``done`` of them finished before this run; :meth:`finished` after each job."""
 
-    def __init__(self, total: int, done: int = 0, *, label: str = "sweep", enabled: bool = True) -> None:
+    def __init__(
+        self, total: int, done: int = 0, *, label: str = "sweep", enabled: bool = True, log: TextIO | None = None
+    ) -> None:
         self.total, self.done, self.failed = total, done, 0
         self.label = label
         self.enabled = enabled
+        self.log = log
         self._started = time.monotonic()
         self._live: Live | None = None
 
@@ -46,7 +50,7 @@ class JobProgress:
         self.failed += int(failed)
         if message is not None and self.enabled:
             elapsed = time.monotonic() - self._started
-            print(f"[{elapsed:7.1f} s {self.done}/{self.total}] {message}", file=sys.stdout, flush=True)
+            print(f"[{elapsed:7.1f} s {self.done}/{self.total}] {message}", file=self.log or sys.stdout, flush=True)
         if self._live is not None:
             self._live.update(self._line())
 

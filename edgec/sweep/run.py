@@ -6,7 +6,7 @@ import os
 import time
 from collections.abc import Callable, Iterable, Iterator, Sequence
 from dataclasses import dataclass, field
-from typing import Any, Protocol
+from typing import Any, Protocol, TextIO
 
 from edgec.sweep.job import Job, Outcome
 from edgec.sweep.progress import JobProgress
@@ -55,13 +55,16 @@ def run_sweep(
     executor: Executor | None = None,
     *,
     describe: Callable[[dict[str, Any]], str] | None = None,
+    on_record: Callable[[dict[str, Any]], None] | None = None,
     progress: bool = True,
+    log: TextIO | None = None,
     label: str = "sweep",
 ) -> SweepResult:
     """Run the ``jobs`` not recorded in the JSON-lines file ``path`` yet (None: no file) on
     ``executor`` (default: the local executor, one job at a time here), appending each
-    record as its job finishes. ``describe(record)`` is the line printed for a job that
-    succeeded; a failed job prints its error. Jobs with the same id are one job."""
+    record as its job finishes, then calling ``on_record(record)``. ``describe(record)`` is
+    the line printed on ``log`` (default: stdout) for a job that succeeded, a failed job's is its error;
+    ``progress=False``: no bar and no lines. Jobs with the same id are one job."""
     from edgec.sweep.local import LocalExecutor
 
     executor = executor or LocalExecutor()
@@ -72,13 +75,15 @@ def run_sweep(
         todo = [job for job in todo_all if job.id not in store]
         by_id = {job.id: job for job in todo}
         skipped = len(todo_all) - len(todo)
-        with JobProgress(len(todo_all), skipped, label=label, enabled=progress) as bar:
+        with JobProgress(len(todo_all), skipped, label=label, enabled=progress, log=log) as bar:
             for outcome in executor.run(todo):
                 job = by_id[outcome.job_id]
                 record = store.add(job, outcome)
                 if record is None:
                     continue
                 retried += int(outcome.attempts > 1)
+                if on_record is not None:
+                    on_record(record)
                 if is_failure(record):
                     bar.finished(f"job {job.id} (seed {job.seed}) failed: {outcome.error}", failed=True)
                 else:

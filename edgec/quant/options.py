@@ -21,6 +21,7 @@ class QuantizeOptions:
     dtype_override: tuple[str, ...] = ()  # NODE=DTYPE
     sensitivity: bool = False  # lower nodes to int8 while the output cosine stays >= sensitivity_min_cosine
     sensitivity_min_cosine: float = 0.999
+    sensitivity_workers: int = 1  # processes that score the nodes one by one (edgec.sweep's local executor)
     accuracy_samples: int = 4  # at most this many samples for the per-node table, auto and sensitivity
     holdout: bool = True  # measure them on samples held out of calibration (edgec.quant.holdout)
     random_samples: int = 8  # samples of calibration "random"
@@ -34,5 +35,7 @@ class QuantizeOptions:
             raise OptionError("quantize: accuracy_samples >= 0, random_samples >= 1 and bins a power of two >= 64")
         if not 0.0 < self.percentile <= 100.0:
             raise OptionError(f"quantize.percentile: {self.percentile} is not in (0, 100]")
+        if self.sensitivity_workers < 1:
+            raise OptionError(f"quantize.sensitivity_workers: {self.sensitivity_workers} is not >= 1")
         if not 0.0 < self.sensitivity_min_cosine <= 1.0:
             raise OptionError(f"quantize.sensitivity_min_cosine: {self.sensitivity_min_cosine} is not in (0, 1]")

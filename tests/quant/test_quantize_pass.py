@@ -143,3 +143,17 @@ def test_int8_and_sensitivity_mode():
     )
     assert sens.int8_nodes  # some nodes lowered
     assert sens.output_cosine >= 0.9999
+
+
+def test_sensitivity_scores_in_worker_processes_are_the_same():
+    """quantize.sensitivity_workers=2 scores the nodes in an edgec.sweep of 2 processes: the same
+    scores and the same int8 nodes as in this process."""
+    proto = conv_model()
+    data = samples(proto, 3)
+    opts = {"progress": False, "accuracy_samples": 2, "sensitivity": True, "sensitivity_min_cosine": 0.9999}
+    here = quantize_model(as_ir(proto), data, QuantizeOptions(**opts))
+    pooled = quantize_model(as_ir(proto), data, QuantizeOptions(**opts, sensitivity_workers=2))
+    assert pooled.int8_nodes == here.int8_nodes
+    single = {k: v for k, v in here.method_scores.items() if k.startswith("int8:")}
+    assert len(single) > 1
+    assert {k: pooled.method_scores[k] for k in single} == pytest.approx(single, abs=1e-9)

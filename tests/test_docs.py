@@ -59,6 +59,10 @@ EXPECTED_SKIPS = {
     ("examples/plugin/README.md", "pip install -e examples/plugin"),
     ("README.md", 'pip install -e ".[torch,lerobot]"'),
     (
+        "README.md",
+        "python examples/aloha/evaluate.py --task transfer_cube --artifact /shared/out/aloha/transfer_cube/x5 \\",
+    ),
+    (
         "examples/lerobot/README.md",
         "python examples/lerobot/make_checkpoint.py act out/lerobot/act --tiny --dataset out/lerobot/data",
     ),

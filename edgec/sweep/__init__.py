@@ -17,6 +17,7 @@ Scripts take the options with :func:`add_executor_arguments` / :func:`executor_f
 from edgec.sweep.job import Job, Outcome, job_id, run_job
 from edgec.sweep.local import LocalExecutor
 from edgec.sweep.options import EXECUTORS, add_executor_arguments, executor_from_args, make_executor
+from edgec.sweep.ray_executor import RayExecutor  # imports Ray only when one starts
 from edgec.sweep.run import Executor, SweepResult, run_sweep
 from edgec.sweep.store import ResultStore, is_failure, read_records
 from edgec.sweep.threads import threads_per_worker, worker_env
@@ -27,6 +28,7 @@ __all__ = [
     "Job",
     "LocalExecutor",
     "Outcome",
+    "RayExecutor",
     "ResultStore",
     "SweepResult",
     "add_executor_arguments",
@@ -41,10 +43,3 @@ __all__ = [
     "worker_env",
 ]
 
-
-def __getattr__(name: str):
-    if name == "RayExecutor":  # imports no Ray itself, but keeps its module out of a plain import
-        from edgec.sweep.ray_executor import RayExecutor
-
-        return RayExecutor
-    raise AttributeError(name)

@@ -30,6 +30,8 @@ the compiled artifact's executable, BPU segments in emulated integer arithmetic)
 the artifact's QDQ graph (``quantized.onnx``) in onnxruntime (``--x5-runner qdq``,
 faster); ``deploy.py`` shows both give the same e1.
 
+Each episode is a job of an :mod:`edgec.sweep`: here (``--workers 1``), in worker
+processes (``--workers N``) or on a Ray cluster (``--executor ray --address auto``).
 Writes ``episodes.jsonl`` (one line per episode, appended as they finish, so a cut
 run keeps what it did; ``--resume`` skips those), ``results.json``, ``results.md``
 (Table V-like), ``success.png`` and ``chunks_<scenario>.png`` (executed actions with

@@ -42,4 +42,3 @@ __all__ = [
     "threads_per_worker",
     "worker_env",
 ]
-

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import signal
@@ -143,3 +144,19 @@ def test_a_job_whose_worker_always_dies_is_recorded_as_failed(tmp_path):
     result = run_sweep(jobs(die_always, 1) + jobs(draw, 2)[1:], None, executor, progress=False)
     assert [r["job_error"] for r in result.failures] == ["WorkerDied: the worker running it died 2 times"]
     assert len(result.results) == 1
+
+
+def test_the_progress_line_is_edgecs(capsys):
+    """The bar is edgec.progress.progress_line (edgec compile's): label, bar, count, time, note;
+    off a terminal only the per-job lines print."""
+    from rich.console import Console
+
+    from edgec.progress import progress_line
+
+    console = Console(record=True, width=100, force_terminal=False, file=io.StringIO())
+    console.print(progress_line("sweep: jobs", 3, 8, 65.2, "1 failed"))
+    text = console.export_text()
+    assert "sweep: jobs" in text and "3/8" in text and "1:05" in text and "1 failed" in text
+    run_sweep(jobs(fail_on, 2, bad=1), None, describe=lambda r: f"x {r['x']}")
+    lines = capsys.readouterr().out.splitlines()
+    assert len(lines) == 2 and lines[0].endswith("1/2] x 0") and "2/2] job " in lines[1] and "ValueError" in lines[1]

@@ -67,13 +67,23 @@ def test_ray_gives_the_same_episodes(tiny_policy, here, tmp_path, ray_instance):
 
     remote = run_sweep(_jobs(tiny_policy), tmp_path / "e.jsonl", RayExecutor(2), progress=False)
     assert _episodes(remote.records) == _episodes(here.records)
+    # evaluate.py --executor ray: the instance running here, the same episodes in its file
+    assert evaluate.main([*_cli(tiny_policy, tmp_path / "cli"), "--episodes", "2", "--executor", "ray"]) == 0
+    lines = (tmp_path / "cli" / "episodes.jsonl").read_text().splitlines()
+    assert sorted(map(json.dumps, _episodes([json.loads(line) for line in lines]))) == sorted(
+        map(json.dumps, _episodes(here.records))
+    )
+
+
+def _cli(tiny_policy, out: Path) -> list[str]:
+    common = ["--artifact", str(tiny_policy["artifact"]), "--data", str(tiny_policy["data"]), "--steps", str(STEPS)]
+    return [*common, "--scenarios", "PC", "float sync", "--m", "0.1", "--x5-runner", "qdq", "--out", str(out)]
 
 
 def test_evaluate_resumes_a_cut_run_with_the_same_episodes(tiny_policy, here, tmp_path):
     """evaluate.py on one seed, then on both with --resume: the first seed's episodes are kept
     (not run again), the file holds each episode once and they are the sweep's."""
-    common = ["--artifact", str(tiny_policy["artifact"]), "--data", str(tiny_policy["data"]), "--steps", str(STEPS)]
-    common += ["--scenarios", "PC", "float sync", "--m", "0.1", "--x5-runner", "qdq", "--out", str(tmp_path)]
+    common = _cli(tiny_policy, tmp_path)
     assert evaluate.main([*common, "--episodes", "1"]) == 0
     first = (tmp_path / "episodes.jsonl").read_text().splitlines()
     assert len(first) == 2

@@ -27,7 +27,7 @@ def make_executor(name: str = "local", workers: int | None = 1, *, address: str 
     raise OptionError(f"unknown executor {name!r}; available: {', '.join(EXECUTORS)}")
 
 
-def add_executor_arguments(parser: argparse.ArgumentParser, *, workers: int = 1) -> None:
+def add_executor_arguments(parser: argparse.ArgumentParser) -> None:
     """``--executor``, ``--workers``, ``--address``, ``--cpus-per-job`` on ``parser``."""
     group = parser.add_argument_group("executor (edgec.sweep)")
     group.add_argument("--executor", choices=EXECUTORS, default="local", help="where jobs run (default: local)")
@@ -35,18 +35,14 @@ def add_executor_arguments(parser: argparse.ArgumentParser, *, workers: int = 1)
         "--workers",
         type=int,
         default=None,
-        help=f"jobs at a time (local: processes, default {workers}; ray: default the cluster's CPUs)",
+        help="jobs at a time (local: processes, default 1: here; ray: default as many as the CPUs allow)",
     )
     group.add_argument(
         "--address", default=None, help="ray: auto or HOST:PORT of a cluster (default: a local instance)"
     )
     group.add_argument("--cpus-per-job", type=float, default=1, help="ray: CPUs each job reserves (and its threads)")
-    parser.set_defaults(_default_workers=workers)
 
 
 def executor_from_args(args: argparse.Namespace):
     """The executor :func:`add_executor_arguments`' options name."""
-    workers = args.workers
-    if workers is None and args.executor == "local":
-        workers = getattr(args, "_default_workers", 1)
-    return make_executor(args.executor, workers, address=args.address, cpus_per_job=args.cpus_per_job)
+    return make_executor(args.executor, args.workers, address=args.address, cpus_per_job=args.cpus_per_job)

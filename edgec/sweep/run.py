@@ -62,9 +62,10 @@ def run_sweep(
 ) -> SweepResult:
     """Run the ``jobs`` not recorded in the JSON-lines file ``path`` yet (None: no file) on
     ``executor`` (default: the local executor, one job at a time here), appending each
-    record as its job finishes, then calling ``on_record(record)``. ``describe(record)`` is
-    the line printed on ``log`` (default: stdout) for a job that succeeded, a failed job's is its error;
-    ``progress=False``: no bar and no lines. Jobs with the same id are one job."""
+    record as its job finishes, then calling ``on_record(record)``. ``describe(record)``
+    is the line printed on ``log`` (default: stdout) for a job that succeeded; a failed
+    job's line is its error. ``progress=False``: no bar and no lines. Jobs with the same
+    id are one job."""
     from edgec.sweep.local import LocalExecutor
 
     executor = executor or LocalExecutor()

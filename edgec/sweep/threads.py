@@ -2,8 +2,9 @@
 
 Each worker gets ``cores // workers`` threads (at least one) for everything that spawns
 its own pool: OpenMP (torch), the BLAS numpy links, edgec's integer kernels and the
-onnxruntime sessions the X5 executable opens (``EDGEC_THREADS``), and MuJoCo renders
-offscreen through EGL unless ``MUJOCO_GL`` says otherwise. The variables are set before
+onnxruntime sessions the X5 executable opens (``EDGEC_THREADS``) and Mesa's software
+rasterizer (llvmpipe, one thread per core by default), and MuJoCo renders offscreen
+through EGL unless ``MUJOCO_GL`` says otherwise. The variables are set before
 a worker imports anything (the process pool's children inherit them, a Ray worker gets
 them from its runtime environment); :func:`apply_worker_threads` also sets torch's
 count in a worker that imported torch already.
@@ -24,6 +25,7 @@ THREAD_VARIABLES = (
     "OPENBLAS_NUM_THREADS",
     "NUMEXPR_NUM_THREADS",
     "EDGEC_THREADS",  # edgec.backends.x5.threads: the integer kernels and the executable's sessions
+    "LP_NUM_THREADS",  # Mesa llvmpipe: the threads that render MuJoCo's frames without a GPU
 )
 
 

@@ -46,7 +46,7 @@ def die_always(x: int, seed: int = 0) -> dict:
 
 
 def environment(x: int, seed: int = 0) -> dict:
-    names = ("OMP_NUM_THREADS", "EDGEC_THREADS", "OPENBLAS_NUM_THREADS", "MUJOCO_GL")
+    names = ("OMP_NUM_THREADS", "EDGEC_THREADS", "OPENBLAS_NUM_THREADS", "LP_NUM_THREADS", "MUJOCO_GL")
     return {"x": x, "pid": os.getpid(), **{n: os.environ.get(n) for n in names}}
 
 

@@ -120,7 +120,7 @@ def test_a_pool_gives_the_same_records_and_each_worker_its_share_of_the_threads(
     assert pooled.records[:6] == here.records  # in the jobs' order, whatever order they finished in
     for r in pooled.records[6:]:
         assert r["pid"] != os.getpid()
-        assert r["OMP_NUM_THREADS"] == r["EDGEC_THREADS"] == r["OPENBLAS_NUM_THREADS"] == "1"
+        assert r["OMP_NUM_THREADS"] == r["EDGEC_THREADS"] == r["OPENBLAS_NUM_THREADS"] == r["LP_NUM_THREADS"] == "1"
         assert r["MUJOCO_GL"] == os.environ.get("MUJOCO_GL", "egl")
     assert dict(os.environ) == before  # this process's environment is left as it was
 

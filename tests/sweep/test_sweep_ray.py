@@ -50,5 +50,5 @@ def test_ray_workers_get_the_thread_settings(ray_instance):
     result = run_sweep(jobs(environment, 2), None, RayExecutor(2), progress=False)
     for r in result.records:
         assert r["pid"] != os.getpid()
-        assert r["OMP_NUM_THREADS"] == r["EDGEC_THREADS"] == r["OPENBLAS_NUM_THREADS"] == "1"
+        assert r["OMP_NUM_THREADS"] == r["EDGEC_THREADS"] == r["OPENBLAS_NUM_THREADS"] == r["LP_NUM_THREADS"] == "1"
         assert r["MUJOCO_GL"] == os.environ.get("MUJOCO_GL", "egl")

@@ -6,7 +6,9 @@ Each check is True (holds), False (fails) or None (does not apply, or a figure i
 * ``latency``: ViT-tiny / DeiT-tiny at most 12 ms on the x5 (int16);
 * ``vs_ort``: edgec's held-out SQNR at least onnxruntime ``quantize_static``'s - 0.5 dB;
 * ``vs_no_isu``: the ISU build's held-out SQNR at least the ``--disable isu`` build's - 1 dB
-  (None when that build has no BPU subgraph: all in float, nothing to compare with).
+  (None when that build has no BPU subgraph: all in float, nothing to compare with);
+* ``vs_report``: report.json's held-out output SQNR within 1 dB of the benchmark's own
+  held-out measurement of the executable (other inputs than the report's).
 
     python benchmarks/corpus_checks.py /tmp/corpus.jsonl     # the table of a saved run
 """
@@ -23,7 +25,8 @@ LATENCY_LIMIT_MS = 12.0
 LATENCY_MODELS = ("timm_vit_tiny", "timm_deit_tiny")
 ORT_MARGIN_DB = 0.5
 NO_ISU_MARGIN_DB = 1.0
-CHECKS = ("placement", "latency", "vs_ort", "vs_no_isu")
+REPORT_MARGIN_DB = 1.0
+CHECKS = ("placement", "latency", "vs_ort", "vs_no_isu", "vs_report")
 
 
 def checks(row: dict[str, Any]) -> dict[str, bool | None]:
@@ -36,6 +39,7 @@ def checks(row: dict[str, Any]) -> dict[str, bool | None]:
         placement = placement and not cpu
     latency = row.get("latency_ms")
     sqnr, ort, no_isu = row.get("sqnr_db"), row.get("ort_sqnr_db"), row.get("sqnr_db_no_isu")
+    report = row.get("report_sqnr_db")
     if (row.get("no_isu") or {}).get("bpu_subgraphs") == 0:
         no_isu = None  # the build without ISU ran everything in float
     return {
@@ -43,6 +47,7 @@ def checks(row: dict[str, Any]) -> dict[str, bool | None]:
         "latency": latency <= LATENCY_LIMIT_MS if row["model"] in LATENCY_MODELS and latency is not None else None,
         "vs_ort": sqnr >= ort - ORT_MARGIN_DB if sqnr is not None and ort is not None else None,
         "vs_no_isu": sqnr >= no_isu - NO_ISU_MARGIN_DB if sqnr is not None and no_isu is not None else None,
+        "vs_report": abs(report - sqnr) <= REPORT_MARGIN_DB if sqnr is not None and report is not None else None,
     }
 
 
@@ -69,6 +74,7 @@ def table(rows: Iterable[dict[str, Any]]) -> str:
         "sqnr",
         "ort",
         "no_isu",
+        "report",
         "comp_s",
         *CHECKS,
     )
@@ -95,6 +101,7 @@ def table(rows: Iterable[dict[str, Any]]) -> str:
                 _cell(row.get("sqnr_db")),
                 _cell(row.get("ort_sqnr_db")),
                 _cell(row.get("sqnr_db_no_isu")),
+                _cell(row.get("report_sqnr_db")),
                 _cell(row.get("compile_seconds")),
                 *(_cell(result[c]) for c in CHECKS),
             )

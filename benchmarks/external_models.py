@@ -16,15 +16,16 @@ dynamo fails; LeRobot ACT in both; ``--exporter both`` for every model):
   exported model in onnxruntime, on 3 held-out inputs (another seed);
 * ``sqnr_db``: the artifact's executable (integer-simulated BPU segments) against float
   onnxruntime on the same 3 held-out inputs, ``oracle_sqnr_db`` the artifact's QDQ model
-  (``quantized.onnx``) in onnxruntime on them, and the report's in-sample ``report_sqnr_db``;
+  (``quantized.onnx``) in onnxruntime on them, and the report's held-out ``report_sqnr_db`` (measured
+  on the calibration samples the compile held out, ``report_sqnr_samples`` of them);
 * ``ort_sqnr_db``: onnxruntime's ``quantize_static`` (QDQ, QInt16 activations and weights,
   symmetric, MinMax, the same 8 calibration samples) run on the same held-out inputs with
   graph optimizations off (the QDQ arithmetic as written), or ``ort_error``;
 * ``sqnr_db_no_isu`` and ``no_isu`` (placement, latency, compile seconds): the same compile
   with ``--disable isu``;
 * ``compile_seconds``, ``export_seconds``, ``ort_seconds``; ``checks``: the acceptance checks
-  of :mod:`corpus_checks` (1 subgraph / 0 transfers, ViT latency, SQNR against onnxruntime
-  and against the no-ISU build).
+  of :mod:`corpus_checks` (1 subgraph / 0 transfers, ViT latency, SQNR against onnxruntime,
+  against the no-ISU build and against the report's own held-out figure).
 
 Images are uniform in [0, 1], other float inputs N(0, 1), integer inputs (a diffusion
 timestep) uniform below their bound. Each model compiles in its own process under
@@ -197,6 +198,7 @@ def compiled(
     quant = report.get("quantization") or {}
     row["dtype"] = quant.get("dtype") or bpu.get("dtype")
     row["report_sqnr_db"] = quant.get("output_sqnr_db")
+    row["report_sqnr_samples"] = quant.get("accuracy_samples")
     return _rounded(row)
 
 

@@ -8,6 +8,7 @@ from typing import Any
 from rich.table import Table
 
 from edgec.artifact import Artifact
+from edgec.quant.holdout import ROUGH_BELOW
 from edgec.report import human
 
 
@@ -51,12 +52,14 @@ def summary_table(artifact: Artifact, output: Path) -> Table:
 def quantization_items(quant: dict[str, Any]) -> list[tuple[str, Any]]:
     """The quantization row: its fields, the accuracy labelled with what it is measured on."""
     basis = quant.get("accuracy")
-    hidden = ("accuracy", "accuracy_samples", "accuracy_reason")
+    hidden = ("accuracy", "accuracy_samples", "accuracy_reason", "output_sqnr_db_per_sample")
     items = [(k, v) for k, v in quant.items() if v is not None and k not in hidden]
     if basis == "unknown":  # random calibration
         items.append(("accuracy", "UNKNOWN (calibrated on random inputs; pass --calib DATA)"))
     elif basis == "held-out":
-        items.append(("accuracy", f"held-out ({quant.get('accuracy_samples')} samples not used for calibration)"))
+        count = quant.get("accuracy_samples") or 0
+        rough = f"; a rough estimate: give {4 * ROUGH_BELOW}+ --calib samples" if count < ROUGH_BELOW else ""
+        items.append(("accuracy", f"held-out ({count} samples not used for calibration{rough})"))
     elif basis == "in-sample":
         items.append(("accuracy", "IN-SAMPLE (measured on the calibration samples themselves: it overstates)"))
     elif basis is not None:

@@ -243,10 +243,17 @@ def test_checks_and_table():
         "sqnr_db": 60.0,
         "ort_sqnr_db": 60.4,
         "sqnr_db_no_isu": 60.9,
+        "report_sqnr_db": 60.8,
     }
     assert corpus_checks.checks(good) == dict.fromkeys(corpus_checks.CHECKS, True)
     bad = {**good, "model": "lerobot_act_240x320", "cpu_ops": {"Transpose": 1}, "ort_sqnr_db": None, "sqnr_db": 50.0}
-    assert corpus_checks.checks(bad) == {"placement": False, "latency": None, "vs_ort": None, "vs_no_isu": False}
+    assert corpus_checks.checks(bad) == {
+        "placement": False,
+        "latency": None,
+        "vs_ort": None,
+        "vs_no_isu": False,
+        "vs_report": False,
+    }
     text = corpus_checks.table([good, bad, {"model": "x", "exporter": "dynamo", "error": "boom"}])
     assert "timm_vit_tiny" in text and "error: boom" in text
-    assert text.splitlines()[-1] == "passed: placement 1/2, latency 1/1, vs_ort 1/1, vs_no_isu 1/2"
+    assert text.splitlines()[-1] == "passed: placement 1/2, latency 1/1, vs_ort 1/1, vs_no_isu 1/2, vs_report 1/2"

@@ -59,15 +59,23 @@ class Agreement:
 
 
 def output_agreement(
-    float_outputs: Sequence[Mapping[str, np.ndarray]], qdq: onnx.ModelProto, samples: Sequence[Mapping[str, np.ndarray]]
+    float_outputs: Sequence[Mapping[str, np.ndarray]],
+    qdq: onnx.ModelProto,
+    samples: Sequence[Mapping[str, np.ndarray]],
+    per_sample: list[float] | None = None,
 ) -> tuple[float, float]:
-    """(min cosine over outputs, min SQNR dB over outputs) of the QDQ model vs float."""
+    """(min cosine over outputs, min SQNR dB over outputs) of the QDQ model vs float, over all
+    ``samples`` together; ``per_sample`` receives each sample's own min SQNR over outputs."""
     session = eir.oracle_session(qdq)
     names = [o.name for o in session.get_outputs()]
     stats = {n: Agreement() for n in names}
     for ref, sample in zip(float_outputs, samples, strict=True):
+        own = {n: Agreement() for n in names}
         for n, value in zip(names, session.run(names, dict(sample)), strict=True):
             stats[n].update(ref[n], value)
+            own[n].update(ref[n], value)
+        if per_sample is not None:
+            per_sample.append(min(a.sqnr_db for a in own.values()))
     return min(s.cosine for s in stats.values()), min(s.sqnr_db for s in stats.values())
 
 

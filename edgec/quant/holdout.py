@@ -6,6 +6,16 @@ The rule: of ``n >= MIN_TOTAL`` samples, the last ``max(1, n // 4)`` are held ou
 ``cap`` (``quantize.accuracy_samples``). The tail rather than every k-th sample: recorded
 episodes are sequences, and a frame next to a calibration frame is nearly the same input.
 With fewer than ``MIN_TOTAL`` samples none is held out and the figures are in-sample.
+Fewer than ``ROUGH_BELOW`` held-out samples (fewer than 16 given) make a rough estimate,
+and the report says so with the per-sample spread: the SQNR of one input depends on
+whether some tensor's range is exceeded on it (a clipped element costs tens of dB), an
+event that two samples show or miss by chance.
+
+The figures are those of ``quantized.onnx`` (the QDQ model: dequantize -> float op ->
+quantize) under the artifact's own scales, whose arithmetic the executable's integer
+BPU segments match to within one step: an estimate of what the executable gets on
+new inputs, not of what scales from all ``n`` samples would get (the held-out samples
+never calibrate).
 
 The samples stream through: at most ``max(cap, MIN_TOTAL - 1)`` of them are held in
 memory at a time, whatever ``n`` is, and a source whose length is not known ahead (a
@@ -22,9 +32,10 @@ import numpy as np
 
 from edgec.quant.calibration.sources import InputSpec, calibration_samples, sample_total
 
-__all__ = ["MIN_TOTAL", "RULE", "CalibrationPart", "held_out_count", "split_calibration"]
+__all__ = ["MIN_TOTAL", "ROUGH_BELOW", "RULE", "CalibrationPart", "held_out_count", "split_calibration"]
 
 MIN_TOTAL = 4
+ROUGH_BELOW = 4
 RULE = f"the last max(1, n // 4) of n >= {MIN_TOTAL} --calib samples (at most quantize.accuracy_samples)"
 Basis = Literal["held-out", "in-sample"]
 

@@ -20,7 +20,7 @@ from edgec.quant.calibration.observers import METHODS
 from edgec.quant.calibration.run import Progress, calibrate
 from edgec.quant.calibration.sources import input_specs
 from edgec.quant.graph import GraphView
-from edgec.quant.holdout import split_calibration
+from edgec.quant.holdout import ROUGH_BELOW, split_calibration
 from edgec.quant.options import QuantizeOptions
 from edgec.quant.plan import name_nodes, parse_overrides, plan_quantization, units_of
 from edgec.quant.qdq import build_qdq, upgrade_opset
@@ -117,20 +117,16 @@ def quantize_model(
     t0 = time.perf_counter()
     per_node: list[NodeAccuracy] = []
     out_cos, out_sqnr = 1.0, math.inf
+    sample_sqnr: list[float] = []
     # after random calibration the figures say nothing: the table lists the tensors only
     measured = [] if random else evaluation[: opts.accuracy_samples]
     if measured or (random and opts.accuracy_samples > 0):
         per_node, out_cos, out_sqnr = per_node_accuracy(proto, params, measured, **qdq_args)
         if measured:  # the output figures of the artifact's own QDQ and float models (no extra outputs)
-            out_cos, out_sqnr = output_agreement(float_reference(proto, measured), qdq, measured)
+            out_cos, out_sqnr = output_agreement(float_reference(proto, measured), qdq, measured, sample_sqnr)
     timings["accuracy"] = time.perf_counter() - t0
-    if diagnostics is not None:
-        for message in params.fallbacks:
-            diagnostics.append(QuantWarning(message))
-        if basis == "in-sample" and measured:
-            diagnostics.append(QuantWarning(in_sample_reason(stats.samples, opts.holdout)))
     timings["total"] = time.perf_counter() - start
-    return QuantizationResult(
+    result = QuantizationResult(
         params,
         qdq,
         per_node,
@@ -144,4 +140,13 @@ def quantize_model(
         accuracy_samples=len(measured),
         calibration_total=part.total if part is not None else stats.samples,
         holdout=opts.holdout,
+        sample_sqnr_db=sample_sqnr,
     )
+    if diagnostics is not None:
+        for message in params.fallbacks:
+            diagnostics.append(QuantWarning(message))
+        if basis == "in-sample" and measured:
+            diagnostics.append(QuantWarning(in_sample_reason(stats.samples, opts.holdout)))
+        if basis == "held-out" and len(measured) < ROUGH_BELOW:
+            diagnostics.append(QuantWarning("accuracy " + result.accuracy_reason))
+    return result

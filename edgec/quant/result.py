@@ -11,7 +11,7 @@ from typing import Any
 import onnx
 
 from edgec.ir import json_default
-from edgec.quant.holdout import MIN_TOTAL, RULE
+from edgec.quant.holdout import MIN_TOTAL, ROUGH_BELOW, RULE
 from edgec.quant.params import QuantParams
 
 __all__ = ["NodeAccuracy", "QuantWarning", "QuantizationResult", "RANDOM_ACCURACY_REASON", "in_sample_reason"]
@@ -20,7 +20,7 @@ RANDOM_ACCURACY_REASON = (
     "calibrated on random inputs (no --calib): the accuracy on real inputs is unknown, "
     "and figures measured on the random samples would say nothing about it"
 )
-ACCURACY_FIELDS = ("min_cosine", "output_cosine", "output_sqnr_db", "worst")
+ACCURACY_FIELDS = ("min_cosine", "output_cosine", "output_sqnr_db", "output_sqnr_db_per_sample", "worst")
 
 
 def in_sample_reason(samples: int, holdout: bool = True) -> str:
@@ -77,6 +77,7 @@ class QuantizationResult:
     accuracy_samples: int = 0
     calibration_total: int = 0  # the samples given (calibration + held out)
     holdout: bool = True  # quantize.holdout: hold samples out when there are enough
+    sample_sqnr_db: list[float] = field(default_factory=list)  # per accuracy sample: its output SQNR
 
     @property
     def accuracy_known(self) -> bool:
@@ -89,10 +90,20 @@ class QuantizationResult:
         if not self.accuracy_known:
             return RANDOM_ACCURACY_REASON
         if self.accuracy_basis == "held-out":
-            return (
+            reason = (
                 f"measured on {self.accuracy_samples} of the {self.calibration_total} --calib samples, held out "
                 f"of calibration ({RULE}); the scales come from the other {self.params.samples}"
             )
+            if self.accuracy_samples < ROUGH_BELOW:
+                spread = ""
+                if len(self.sample_sqnr_db) > 1:
+                    low, high = min(self.sample_sqnr_db), max(self.sample_sqnr_db)
+                    spread = f" (per sample {low:.1f} to {high:.1f} dB)"
+                reason += (
+                    f"; {self.accuracy_samples} sample(s) make a rough estimate{spread}: give "
+                    f"{MIN_TOTAL * ROUGH_BELOW} or more --calib samples to hold {ROUGH_BELOW} out"
+                )
+            return reason
         if self.accuracy_basis == "unmeasured":
             return "not measured (quantize.accuracy_samples=0)"
         return in_sample_reason(self.params.samples, self.holdout)
@@ -113,6 +124,7 @@ class QuantizationResult:
             "min_cosine": self.min_cosine,
             "output_cosine": self.output_cosine,
             "output_sqnr_db": _finite(self.output_sqnr_db),
+            "output_sqnr_db_per_sample": [_finite(v) for v in self.sample_sqnr_db],
             "quantized_nodes": len(self.params.nodes),
             "int8_nodes": len(self.int8_nodes),
             "bias_fallbacks": len(self.params.fallbacks),

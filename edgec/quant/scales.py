@@ -1,8 +1,9 @@
 """Scales: symmetric (zero point 0) scales of activations, weights and biases.
 
 * activations: one scale per tensor, from the calibration method's threshold; with
-  ``max`` in int16, and for a tensor whose range rests on few values, with headroom
-  from the spread of the per-sample maxima (:func:`activation_thresholds`);
+  ``max`` in int16 with headroom (the spread of the per-sample maxima, at least a
+  quarter of the max), and for a tensor whose range rests on few values with the spread
+  in any type; never above a bounded op's bound (:func:`activation_thresholds`);
 * weights of Conv / Gemm / MatMul: one scale per output channel, values in
   [-qmax, qmax]; other float constants an integer op reads: one scale per tensor;
 * biases of Conv / Gemm, and the constant of an Add the plan folds into a Conv or
@@ -169,6 +170,10 @@ def choose_scales(
 
 #: Ops whose output lies within their input's range (a mean of its values).
 MEAN_OPS = frozenset({"ReduceMean", "GlobalAveragePool", "AveragePool"})
+#: Ops whose output's magnitude never exceeds a bound, whatever the input.
+BOUNDED_OPS = {"Softmax": 1.0, "Sigmoid": 1.0, "Tanh": 1.0, "HardSigmoid": 1.0}
+#: int16 ``max``: the least headroom over the calibrated max, as a fraction of it.
+INT16_HEADROOM = 0.25
 
 
 def activation_thresholds(
@@ -181,18 +186,22 @@ def activation_thresholds(
     samples must therefore hold on new inputs. A range taken as the samples' max is
     exceeded by the next sample's with probability 1/(samples + 1), so:
 
-    * ``max`` in int16 takes the max plus the spread of the per-sample maxima
-      (``AbsMaxObserver.headroom_threshold``). In int16 a step is 1/32767 of the range:
-      resolution is cheap (a 10% wider range costs 0.8 dB of quantization noise, still
-      near -90 dB), while one clipped element on a new input costs far more (one element
-      2% over the range of a conv output took its SQNR from 78 to 68 dB). int8, whose
-      steps are 256 times coarser, keeps the plain max;
+    * ``max`` in int16 takes the max plus a headroom: the spread of the per-sample maxima
+      (``AbsMaxObserver.headroom_threshold``), and at least :data:`INT16_HEADROOM` of the
+      max. In int16 a step is 1/32767 of the range: resolution is cheap (25% wider costs
+      1.9 dB of rounding noise, still near -85 dB), while clipping on a new input costs far
+      more (one element 2% over the range of a conv output took its SQNR from 78 to 68 dB;
+      spatial-softmax logits 3% over: 72 to 42 dB). The spread alone is not enough: on
+      6 samples the per-sample maxima of an attention output varied by 0.4% and the next
+      input's max lay 1.3% above them; a conv's by 10% and the next 12% above, an MLP's
+      18% above. int8, whose steps are 256 times coarser, keeps the plain max;
     * a sparse tensor (``AbsMaxObserver.few_values``: a normalization's per-group mean,
-      variance, std) takes that headroom whatever the method or type: its max is the
-      max of few draws, and one group's statistic saturating scales a whole group wrong;
+      variance, std) takes the spread whatever the method or type: its max is the max of
+      few draws, and one group's statistic saturating scales a whole group wrong;
     * a mean (ReduceMean, GlobalAveragePool, AveragePool) never leaves its input's range
       (a variance is the mean of squares, within the square's range): its headroom stops
-      at its input's threshold.
+      at its input's threshold; an op whose output is bounded (Softmax, Sigmoid, Tanh,
+      HardSigmoid: ``|y| <= 1``) never gets a threshold above its bound.
     """
     thresholds: dict[str, float] = {}
     sparse: list[str] = []
@@ -205,6 +214,8 @@ def activation_thresholds(
             sparse.append(name)
         if obs is not None and (obs.few_values() or (method == "max" and info["dtype"] == "int16")):
             thresholds[name] = obs.headroom_threshold()
+            if method == "max" and info["dtype"] == "int16":
+                thresholds[name] = max(thresholds[name], obs.amax * (1.0 + INT16_HEADROOM))
             headroom.append(name)
         else:
             thresholds[name] = stats.threshold(name, method, qmax(info["dtype"]), percentile)
@@ -215,6 +226,11 @@ def activation_thresholds(
         source = tensors.get(producer.input[0], {}).get("alias", producer.input[0])
         if source in thresholds and thresholds[source] > ZERO_THRESHOLD:
             thresholds[name] = min(thresholds[name], max(thresholds[source], stats.absmax[name].amax))
+    for name in headroom:
+        producer = g.producer.get(name)
+        bound = BOUNDED_OPS.get(producer.op_type) if producer is not None else None
+        if bound is not None and producer.output[0] == name:
+            thresholds[name] = min(thresholds[name], max(bound, stats.absmax[name].amax))
     return thresholds, sparse
 
 

@@ -13,6 +13,7 @@ from quant_models import as_ir, conv_model, mlp_model, samples
 from edgec.errors import CalibrationError
 from edgec.quant import QuantizeOptions, quantize_model, scale_for
 from edgec.quant.calibration import HistogramObserver, calibration_samples, input_specs
+from edgec.quant.scales import INT16_HEADROOM
 
 FAST = QuantizeOptions(progress=False, accuracy_samples=0)
 
@@ -77,7 +78,8 @@ def test_zero_and_constant_tensors_get_finite_nonzero_scales():
     assert all(s > 0 and math.isfinite(s) for s in scales.values())
     constant = [{"x": np.full((1, 3, 16, 16), 2.5, np.float32)}]
     result = quantize_model(as_ir(conv_model()), constant, FAST)
-    assert result.params.tensors["x"]["scale"] == pytest.approx(2.5 / 32767, rel=1e-6)
+    # int16 max: the constant's range plus the least headroom
+    assert result.params.tensors["x"]["scale"] == pytest.approx(2.5 * (1 + INT16_HEADROOM) / 32767, rel=1e-6)
 
 
 def test_sources_npz_stack_directory_and_iterable(tmp_path):

@@ -11,6 +11,7 @@ from quant_models import as_ir, samples
 
 from edgec.quant import QuantizeOptions, quantize_model
 from edgec.quant.calibration import AbsMaxObserver
+from edgec.quant.scales import INT16_HEADROOM
 
 
 def group_norm_model() -> onnx.ModelProto:
@@ -75,9 +76,10 @@ def test_observer_headroom_is_the_spread_of_the_per_sample_maxima():
 
 
 def test_int16_max_takes_headroom_and_int8_the_plain_max():
+    """int16: the max plus the spread of the per-sample maxima, at least a quarter of the max."""
     proto = group_norm_model()
     maxima = per_sample_amax(proto, "c")
-    expected = max(maxima) + (max(maxima) - min(maxima))
+    expected = max(maxima) + max(max(maxima) - min(maxima), INT16_HEADROOM * max(maxima))
     s16 = quantize(proto).params.scale("c")
     s8 = quantize(proto, "int8").params.scale("c")
     assert abs(s16 * 32767 / expected - 1) < 1e-5
@@ -114,3 +116,35 @@ def test_statistics_hold_on_new_inputs():
     for stat in ("mean", "var", "std"):
         held_out = per_sample_amax(proto, stat, 16, seed=7)
         assert max(held_out) <= params.scale(stat) * 32767, stat
+
+
+def softmax_model() -> onnx.ModelProto:
+    """x[1, 4, 8, 8] -> Conv -> Softmax over the last axis -> Conv: attention-like probabilities."""
+    rng = np.random.default_rng(5)
+    inits = [
+        numpy_helper.from_array((rng.standard_normal((4, 4, 1, 1)) * 3.0).astype(np.float32), "w1"),
+        numpy_helper.from_array((rng.standard_normal((2, 4, 1, 1)) * 0.5).astype(np.float32), "w2"),
+    ]
+    nodes = [
+        helper.make_node("Conv", ["x", "w1"], ["logits"], name="conv1"),
+        helper.make_node("Softmax", ["logits"], ["p"], name="softmax", axis=-1),
+        helper.make_node("Conv", ["p", "w2"], ["y"], name="conv2"),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "softmax",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 4, 8, 8])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 2, 8, 8])],
+        initializer=inits,
+    )
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)], ir_version=8)
+
+
+def test_a_bounded_output_never_gets_a_threshold_above_its_bound():
+    """Softmax's |y| <= 1: its int16 headroom stops at 1; an unbounded tensor keeps all of it."""
+    proto = softmax_model()
+    params = quantize(proto).params
+    p_max, logits_max = max(per_sample_amax(proto, "p")), max(per_sample_amax(proto, "logits"))
+    assert p_max * (1 + INT16_HEADROOM) > 1.0  # the headroom would pass the bound
+    assert abs(params.scale("p") * 32767 - 1.0) < 1e-6
+    assert params.scale("logits") * 32767 >= logits_max * (1 + INT16_HEADROOM) * (1 - 1e-6)

@@ -45,7 +45,21 @@ def test_figures_come_from_the_held_out_tail():
     assert report["accuracy"] == "held-out" and report["accuracy_samples"] == 2 and report["samples"] == 6
     assert "2 of the 8 --calib samples, held out" in report["accuracy_reason"]
     assert "**held-out** output cosine" in result.markdown()
-    assert ("accuracy", "held-out (2 samples not used for calibration)") in quantization_items(report)
+    rough = "held-out (2 samples not used for calibration; a rough estimate: give 16+ --calib samples)"
+    assert ("accuracy", rough) in quantization_items(report)
+    # two held-out samples: a rough estimate, said with the per-sample spread
+    per_sample = [_sqnr([r], [oracle.run(["y"], x)[0]]) for r, x in zip(reference, held, strict=True)]
+    assert report["output_sqnr_db_per_sample"] == pytest.approx(per_sample, abs=0.01)
+    low, high = min(per_sample), max(per_sample)
+    assert f"2 sample(s) make a rough estimate (per sample {low:.1f} to {high:.1f} dB)" in report["accuracy_reason"]
+
+
+def test_enough_held_out_samples_are_no_rough_estimate():
+    proto = conv_model()
+    report = quantize_model(as_ir(proto), samples(proto, 16), FAST).report()
+    assert report["accuracy_samples"] == 4 and len(report["output_sqnr_db_per_sample"]) == 4
+    assert "rough" not in report["accuracy_reason"]
+    assert ("accuracy", "held-out (4 samples not used for calibration)") in quantization_items(report)
 
 
 def test_a_stream_of_unknown_length_splits_the_same():

@@ -165,7 +165,8 @@ def choose_scales(
                         )
                 nq.bias = {**spec, "shift": [int(k) for k in shift]}
         new_nodes[name] = nq
-    return QuantParams(dtype, method, stats.samples, out, new_nodes, fallbacks, calibration_warnings(stats, sparse))
+    warnings = calibration_warnings(stats, sparse, list(thresholds))
+    return QuantParams(dtype, method, stats.samples, out, new_nodes, fallbacks, warnings)
 
 
 #: Ops whose output lies within their input's range (a mean of its values).
@@ -234,8 +235,11 @@ def activation_thresholds(
     return thresholds, sparse
 
 
-def calibration_warnings(stats: CalibrationStats, sparse: Sequence[str]) -> list[str]:
-    """What the user should know about how much the ranges rest on."""
+def calibration_warnings(stats: CalibrationStats, sparse: Sequence[str], tensors: Sequence[str] = ()) -> list[str]:
+    """What the user should know about how much the ranges rest on: few samples, few values,
+    and among ``tensors`` the volatile ones, whose per-sample maxima spread by more than
+    :data:`INT16_HEADROOM` of their max (a new input's max is then poorly known: on 6
+    samples of a diffusion UNet's FiLM product, maxima of 1.7 to 2.6, and the next input's 4.3)."""
     messages = []
     if 0 < stats.samples < FEW_SAMPLES:
         messages.append(
@@ -248,6 +252,20 @@ def calibration_warnings(stats: CalibrationStats, sparse: Sequence[str]) -> list
             f"{len(sparse)} tensor(s) have a calibrated range resting on fewer than {FEW_VALUES} values, e.g. "
             f"'{sparse[0]}' ({obs.elements} element(s) x {obs.samples} sample(s)): their scales get headroom "
             "(the spread of the per-sample maxima), but more calibration samples make them reliable"
+        )
+    spread = {}
+    for name in tensors:
+        obs = stats.absmax.get(name)
+        if obs is not None and obs.samples > 1 and obs.amax > ZERO_THRESHOLD:
+            spread[name] = (obs.amax - obs.sample_low) / obs.amax
+    volatile = sorted((t for t, v in spread.items() if v > INT16_HEADROOM), key=lambda t: -spread[t])
+    if volatile:
+        obs = stats.absmax[volatile[0]]
+        messages.append(
+            f"{len(volatile)} tensor(s) have per-sample maxima that vary by more than {INT16_HEADROOM:.0%} of their "
+            f"max, e.g. '{volatile[0]}' ({obs.sample_low:.4g} to {obs.amax:.4g} over {obs.samples} samples): new "
+            "inputs may well exceed their ranges (the headroom is that spread); more calibration samples, covering "
+            "the inputs the model will see, make them reliable"
         )
     return messages
 

@@ -148,3 +148,17 @@ def test_a_bounded_output_never_gets_a_threshold_above_its_bound():
     assert p_max * (1 + INT16_HEADROOM) > 1.0  # the headroom would pass the bound
     assert abs(params.scale("p") * 32767 - 1.0) < 1e-6
     assert params.scale("logits") * 32767 >= logits_max * (1 + INT16_HEADROOM) * (1 - 1e-6)
+
+
+def test_volatile_ranges_warn():
+    """A tensor whose per-sample maxima spread by more than the int16 headroom is named."""
+    proto = softmax_model()
+    stats_free = quantize(proto).params.warnings
+    maxima = per_sample_amax(proto, "logits")
+    volatile = (max(maxima) - min(maxima)) / max(maxima) > INT16_HEADROOM
+    named = [w for w in stats_free if "per-sample maxima that vary by more than 25%" in w]
+    assert bool(named) == volatile
+    scaled = [{"x": x["x"] * (1.0 + 3.0 * i)} for i, x in enumerate(samples(proto, 8))]
+    warnings = quantize_model(as_ir(proto), scaled, QuantizeOptions(progress=False, accuracy_samples=0)).params.warnings
+    (message,) = [w for w in warnings if "per-sample maxima that vary by more than 25%" in w]
+    assert message.startswith("2 tensor(s)") and ("'x'" in message or "'logits'" in message)  # not p: bounded

@@ -1,8 +1,8 @@
 """Scales: symmetric (zero point 0) scales of activations, weights and biases.
 
 * activations: one scale per tensor, from the calibration method's threshold; with
-  ``max`` in int16 with headroom (the spread of the per-sample maxima, at least a
-  quarter of the max), and for a tensor whose range rests on few values with the spread
+  ``max`` in int16 with headroom (twice the spread of the per-sample maxima, at least
+  an eighth of the max), and for a tensor whose range rests on few values with the spread
   in any type; never above a bounded op's bound (:func:`activation_thresholds`);
 * weights of Conv / Gemm / MatMul: one scale per output channel, values in
   [-qmax, qmax]; other float constants an integer op reads: one scale per tensor;
@@ -173,8 +173,12 @@ def choose_scales(
 MEAN_OPS = frozenset({"ReduceMean", "GlobalAveragePool", "AveragePool"})
 #: Ops whose output's magnitude never exceeds a bound, whatever the input.
 BOUNDED_OPS = {"Softmax": 1.0, "Sigmoid": 1.0, "Tanh": 1.0, "HardSigmoid": 1.0}
-#: int16 ``max``: the least headroom over the calibrated max, as a fraction of it.
-INT16_HEADROOM = 0.25
+#: int16 ``max``: the headroom over the calibrated max is this many spreads of the
+#: per-sample maxima, and at least INT16_HEADROOM of the max.
+INT16_SPREADS = 2.0
+INT16_HEADROOM = 0.125
+#: Per-sample maxima spread by more than this fraction of the max: the range is volatile.
+VOLATILE_SPREAD = 0.25
 
 
 def activation_thresholds(
@@ -187,15 +191,17 @@ def activation_thresholds(
     samples must therefore hold on new inputs. A range taken as the samples' max is
     exceeded by the next sample's with probability 1/(samples + 1), so:
 
-    * ``max`` in int16 takes the max plus a headroom: the spread of the per-sample maxima
-      (``AbsMaxObserver.headroom_threshold``), and at least :data:`INT16_HEADROOM` of the
-      max. In int16 a step is 1/32767 of the range: resolution is cheap (25% wider costs
-      1.9 dB of rounding noise, still near -85 dB), while clipping on a new input costs far
-      more (one element 2% over the range of a conv output took its SQNR from 78 to 68 dB;
-      spatial-softmax logits 3% over: 72 to 42 dB). The spread alone is not enough: on
-      6 samples the per-sample maxima of an attention output varied by 0.4% and the next
-      input's max lay 1.3% above them; a conv's by 10% and the next 12% above, an MLP's
-      18% above. int8, whose steps are 256 times coarser, keeps the plain max;
+    * ``max`` in int16 takes the max plus a headroom: :data:`INT16_SPREADS` (2) times the
+      spread of the per-sample maxima (max - smallest max), and at least
+      :data:`INT16_HEADROOM` (1/8) of the max. In int16 a step is 1/32767 of the range:
+      resolution is cheap (12.5% wider costs 1 dB of rounding noise, still near -85 dB),
+      while clipping on a new input costs far more (one element 2% over the range of a
+      conv output took its SQNR from 78 to 68 dB; spatial-softmax logits 3% over: 72 to
+      42 dB). One spread is not enough: on 6 samples, the next input's max lay 1.2 to 1.4
+      spreads above the max for convs, 2 for a diffusion UNet's FiLM product; and where
+      the maxima barely vary (an attention output's by 0.4%), 1.3% above. (A quarter of
+      the max instead of an eighth cost 1.2 to 2.4 dB on models that never clip.) int8,
+      whose steps are 256 times coarser, keeps the plain max;
     * a sparse tensor (``AbsMaxObserver.few_values``: a normalization's per-group mean,
       variance, std) takes the spread whatever the method or type: its max is the max of
       few draws, and one group's statistic saturating scales a whole group wrong;
@@ -216,7 +222,8 @@ def activation_thresholds(
         if obs is not None and (obs.few_values() or (method == "max" and info["dtype"] == "int16")):
             thresholds[name] = obs.headroom_threshold()
             if method == "max" and info["dtype"] == "int16":
-                thresholds[name] = max(thresholds[name], obs.amax * (1.0 + INT16_HEADROOM))
+                spread = obs.amax - obs.sample_low if obs.samples else 0.0
+                thresholds[name] = obs.amax + max(INT16_SPREADS * spread, INT16_HEADROOM * obs.amax)
             headroom.append(name)
         else:
             thresholds[name] = stats.threshold(name, method, qmax(info["dtype"]), percentile)
@@ -238,7 +245,7 @@ def activation_thresholds(
 def calibration_warnings(stats: CalibrationStats, sparse: Sequence[str], tensors: Sequence[str] = ()) -> list[str]:
     """What the user should know about how much the ranges rest on: few samples, few values,
     and among ``tensors`` the volatile ones, whose per-sample maxima spread by more than
-    :data:`INT16_HEADROOM` of their max (a new input's max is then poorly known: on 6
+    :data:`VOLATILE_SPREAD` of their max (a new input's max is then poorly known: on 6
     samples of a diffusion UNet's FiLM product, maxima of 1.7 to 2.6, and the next input's 4.3)."""
     messages = []
     if 0 < stats.samples < FEW_SAMPLES:
@@ -258,13 +265,13 @@ def calibration_warnings(stats: CalibrationStats, sparse: Sequence[str], tensors
         obs = stats.absmax.get(name)
         if obs is not None and obs.samples > 1 and obs.amax > ZERO_THRESHOLD:
             spread[name] = (obs.amax - obs.sample_low) / obs.amax
-    volatile = sorted((t for t, v in spread.items() if v > INT16_HEADROOM), key=lambda t: -spread[t])
+    volatile = sorted((t for t, v in spread.items() if v > VOLATILE_SPREAD), key=lambda t: -spread[t])
     if volatile:
         obs = stats.absmax[volatile[0]]
         messages.append(
-            f"{len(volatile)} tensor(s) have per-sample maxima that vary by more than {INT16_HEADROOM:.0%} of their "
+            f"{len(volatile)} tensor(s) have per-sample maxima that vary by more than {VOLATILE_SPREAD:.0%} of their "
             f"max, e.g. '{volatile[0]}' ({obs.sample_low:.4g} to {obs.amax:.4g} over {obs.samples} samples): new "
-            "inputs may well exceed their ranges (the headroom is that spread); more calibration samples, covering "
+            "inputs may well exceed their ranges (the int16 headroom is twice that spread); more calibration samples, covering "
             "the inputs the model will see, make them reliable"
         )
     return messages

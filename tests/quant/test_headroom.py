@@ -11,7 +11,7 @@ from quant_models import as_ir, samples
 
 from edgec.quant import QuantizeOptions, quantize_model
 from edgec.quant.calibration import AbsMaxObserver
-from edgec.quant.scales import INT16_HEADROOM
+from edgec.quant.scales import INT16_HEADROOM, INT16_SPREADS, VOLATILE_SPREAD
 
 
 def group_norm_model() -> onnx.ModelProto:
@@ -76,10 +76,10 @@ def test_observer_headroom_is_the_spread_of_the_per_sample_maxima():
 
 
 def test_int16_max_takes_headroom_and_int8_the_plain_max():
-    """int16: the max plus the spread of the per-sample maxima, at least a quarter of the max."""
+    """int16: the max plus twice the spread of the per-sample maxima, at least an eighth of the max."""
     proto = group_norm_model()
     maxima = per_sample_amax(proto, "c")
-    expected = max(maxima) + max(max(maxima) - min(maxima), INT16_HEADROOM * max(maxima))
+    expected = max(maxima) + max(INT16_SPREADS * (max(maxima) - min(maxima)), INT16_HEADROOM * max(maxima))
     s16 = quantize(proto).params.scale("c")
     s8 = quantize(proto, "int8").params.scale("c")
     assert abs(s16 * 32767 / expected - 1) < 1e-5
@@ -144,10 +144,10 @@ def test_a_bounded_output_never_gets_a_threshold_above_its_bound():
     """Softmax's |y| <= 1: its int16 headroom stops at 1; an unbounded tensor keeps all of it."""
     proto = softmax_model()
     params = quantize(proto).params
-    p_max, logits_max = max(per_sample_amax(proto, "p")), max(per_sample_amax(proto, "logits"))
-    assert p_max * (1 + INT16_HEADROOM) > 1.0  # the headroom would pass the bound
+    p, logits = per_sample_amax(proto, "p"), per_sample_amax(proto, "logits")
+    assert max(p) + max(INT16_SPREADS * (max(p) - min(p)), INT16_HEADROOM * max(p)) > 1.0  # would pass the bound
     assert abs(params.scale("p") * 32767 - 1.0) < 1e-6
-    assert params.scale("logits") * 32767 >= logits_max * (1 + INT16_HEADROOM) * (1 - 1e-6)
+    assert params.scale("logits") * 32767 >= max(logits) * (1 + INT16_HEADROOM) * (1 - 1e-6)
 
 
 def test_volatile_ranges_warn():
@@ -155,7 +155,7 @@ def test_volatile_ranges_warn():
     proto = softmax_model()
     stats_free = quantize(proto).params.warnings
     maxima = per_sample_amax(proto, "logits")
-    volatile = (max(maxima) - min(maxima)) / max(maxima) > INT16_HEADROOM
+    volatile = (max(maxima) - min(maxima)) / max(maxima) > VOLATILE_SPREAD
     named = [w for w in stats_free if "per-sample maxima that vary by more than 25%" in w]
     assert bool(named) == volatile
     scaled = [{"x": x["x"] * (1.0 + 3.0 * i)} for i, x in enumerate(samples(proto, 8))]

@@ -79,6 +79,7 @@ def per_node_accuracy(
     *,
     qdq: tuple[onnx.ModelProto, Mapping[str, str]] | None = None,
     float_outputs: Sequence[Mapping[str, np.ndarray]] | None = None,
+    per_sample: list[float] | None = None,
     **qdq_args: Any,
 ) -> tuple[list[NodeAccuracy], float, float]:
     """Float vs QDQ at every requantized tensor and at the outputs, over ``samples``; with
@@ -89,7 +90,8 @@ def per_node_accuracy(
     built: neither model is copied, and one run per sample and model gives the table and
     the output figures. ``float_outputs`` (the plain float model's outputs per sample,
     :func:`float_reference`) are what the outputs are compared to when given: the float
-    session of the table, with every tensor an output, is optimized less."""
+    session of the table, with every tensor an output, is optimized less. ``per_sample``
+    receives each sample's own min output SQNR (the figures are over all samples together)."""
     model, dq = qdq if qdq is not None else build_qdq(proto, params, **qdq_args)
     if not samples:
         return table_rows(params, dq), math.nan, math.nan
@@ -108,10 +110,15 @@ def per_node_accuracy(
         q_vals = q_session.run(q_names, dict(sample))
         for t, a, b in zip(f_names, f_vals, q_vals, strict=True):
             stats[t].update(a, b)
-        if float_outputs is not None:
-            for o, b in zip(f_names, q_vals, strict=True):
-                if o in out_stats:
-                    out_stats[o].update(float_outputs[k][o], b)
+        own = {o: Agreement() for o in outputs}
+        for o, a, b in zip(f_names, f_vals, q_vals, strict=True):
+            if o in own:
+                ref = float_outputs[k][o] if float_outputs is not None else a
+                own[o].update(ref, b)
+                if float_outputs is not None:
+                    out_stats[o].update(ref, b)
+        if per_sample is not None:
+            per_sample.append(min(s.sqnr_db for s in own.values()))
     producer = _producers(params)
     rows = []
     for t in tensors:

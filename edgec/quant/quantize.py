@@ -20,7 +20,7 @@ from edgec.quant.calibration.observers import METHODS
 from edgec.quant.calibration.run import Progress, calibrate
 from edgec.quant.calibration.sources import input_specs
 from edgec.quant.graph import GraphView
-from edgec.quant.holdout import split_calibration
+from edgec.quant.holdout import ROUGH_BELOW, split_calibration
 from edgec.quant.options import QuantizeOptions
 from edgec.quant.plan import name_nodes, parse_overrides, plan_quantization, units_of
 from edgec.quant.qdq import build_qdq, upgrade_opset
@@ -121,21 +121,19 @@ def quantize_model(
     t0 = time.perf_counter()
     per_node: list[NodeAccuracy] = []
     out_cos, out_sqnr = 1.0, math.inf
+    sample_sqnr: list[float] = []
     # after random calibration the figures say nothing: the table lists the tensors only
     measured = [] if random else evaluation[: opts.accuracy_samples]
     if measured:  # the output figures: the plain float model vs the table's QDQ runs (the artifact's QDQ)
         reference = float_ref[: len(measured)] if float_ref is not None else float_reference(proto, measured)
-        per_node, out_cos, out_sqnr = per_node_accuracy(proto, params, measured, qdq=(qdq, dq), float_outputs=reference)
+        per_node, out_cos, out_sqnr = per_node_accuracy(
+            proto, params, measured, qdq=(qdq, dq), float_outputs=reference, per_sample=sample_sqnr
+        )
     elif random and opts.accuracy_samples > 0:
         per_node, out_cos, out_sqnr = table_rows(params, dq), math.nan, math.nan
     timings["accuracy"] = time.perf_counter() - t0
-    if diagnostics is not None:
-        for message in params.fallbacks:
-            diagnostics.append(QuantWarning(message))
-        if basis == "in-sample" and measured:
-            diagnostics.append(QuantWarning(in_sample_reason(stats.samples, opts.holdout)))
     timings["total"] = time.perf_counter() - start
-    return QuantizationResult(
+    result = QuantizationResult(
         params,
         qdq,
         per_node,
@@ -149,4 +147,13 @@ def quantize_model(
         accuracy_samples=len(measured),
         calibration_total=part.total if part is not None else stats.samples,
         holdout=opts.holdout,
+        sample_sqnr_db=sample_sqnr,
     )
+    if diagnostics is not None:
+        for message in params.fallbacks:
+            diagnostics.append(QuantWarning(message))
+        if basis == "in-sample" and measured:
+            diagnostics.append(QuantWarning(in_sample_reason(stats.samples, opts.holdout)))
+        if basis == "held-out" and len(measured) < ROUGH_BELOW:
+            diagnostics.append(QuantWarning("accuracy " + result.accuracy_reason))
+    return result

@@ -18,6 +18,7 @@ from edgec.errors import OptionError
 from edgec.placement.graph import GraphView
 from edgec.placement.place import format_reason, place_nodes
 from edgec.placement.result import (
+    INPUT_CONVERSION_REASON,
     MOVED_REASON,
     SEGMENT_KEY,
     UNIT_KEY,
@@ -154,6 +155,9 @@ def partition_model(
             layout, decisions, estimated = _move_islands(
                 view, placement, reasons, layout, costs, graph, pinned, max_island_nodes
             )
+    by_name = {n.name: n for n in view.nodes}
+    for name, source in layout.conversions.items():
+        reasons[name] = INPUT_CONVERSION_REASON.format(op=by_name[name].op_type, input=source)
     result = PartitionResult(
         layout.placement,
         reasons,
@@ -162,6 +166,7 @@ def partition_model(
         decisions,
         estimated,
         [n.name for n in view.constants],
+        dict(layout.conversions),
     )
     return result, warnings
 

@@ -23,6 +23,10 @@ SEGMENT_KEY = "edgec.segment"
 # The reasons the partition itself gives (an operator's constraints give the others).
 USER_CPU_REASON = "{op} is placed on the CPU by the user (partition.run_on_cpu)"
 NO_BPU_NEIGHBOUR = "{op} is not a BPU operator and has no BPU neighbour to fold into: placing on CPU"
+INPUT_CONVERSION_REASON = (
+    "{op} converts the graph input '{input}' to the float tensor the BPU reads: the host runs it with the "
+    "input's conversion (an I/O conversion, like quantizing a float input), not as a CPU op"
+)
 MOVED_REASON = (
     "{op} is in a small BPU island whose transfers cost more than the BPU saves: placed on CPU by the cost model"
 )
@@ -77,6 +81,8 @@ class PartitionResult:
     decisions: list[str] = field(default_factory=list)
     estimated_ms: float | None = None
     constants: list[str] = field(default_factory=list)  # constant nodes: copied, never transferred
+    # CPU nodes that are the host's conversion of a graph input (node -> input; see placement.conversion)
+    input_conversions: dict[str, str] = field(default_factory=dict)
 
     @property
     def bpu_subgraphs(self) -> int:
@@ -84,7 +90,18 @@ class PartitionResult:
 
     @property
     def cpu_subgraphs(self) -> int:
-        return sum(1 for s in self.segments if s.unit == "cpu")
+        """CPU segments with a node other than an input's conversion (which the host runs as I/O)."""
+        return sum(1 for s in self.segments if s.unit == "cpu" and not self._converts_only(s))
+
+    def _converts_only(self, segment: Segment) -> bool:
+        constants = set(self.constants)
+        nodes = [n for n in segment.nodes if n not in constants]
+        return bool(nodes) and all(n in self.input_conversions for n in nodes)
+
+    @property
+    def cpu_nodes(self) -> list[str]:
+        """The nodes placed on the CPU, the host's input conversions apart."""
+        return [n for n, u in self.placement.items() if u == "cpu" and n not in self.input_conversions]
 
     @property
     def segment_transfers(self) -> list[Transfer]:
@@ -109,7 +126,8 @@ class PartitionResult:
         units = list(self.placement.values())
         return {
             "bpu_nodes": units.count("bpu"),
-            "cpu_nodes": units.count("cpu"),
+            "cpu_nodes": len(self.cpu_nodes),
+            "input_conversion_nodes": len(self.input_conversions),
             "bpu_subgraphs": self.bpu_subgraphs,
             "cpu_subgraphs": self.cpu_subgraphs,
             "transfers": len(self.segment_transfers),

@@ -13,11 +13,12 @@ from __future__ import annotations
 
 import heapq
 import math
-from collections.abc import Mapping, Sequence
+from collections.abc import Collection, Mapping, Sequence
 from dataclasses import dataclass
 
 import onnx_ir as ir
 
+from edgec.placement.conversion import input_conversions
 from edgec.placement.graph import GraphView
 from edgec.placement.result import Segment, Transfer, Unit
 
@@ -211,12 +212,16 @@ def _build_segments(
     return segments, {n.name: segment_of[id(n)] for n in view.nodes if id(n) in segment_of}
 
 
-def find_transfers(view: GraphView, segments: Sequence[Segment], graph: ir.Graph) -> list[Transfer]:
+def find_transfers(
+    view: GraphView, segments: Sequence[Segment], graph: ir.Graph, conversions: Collection[str] = ()
+) -> list[Transfer]:
     """Every CPU<->BPU crossing; graph inputs come from the CPU, graph outputs go to it.
 
     A BPU value read outside its segment leaves the BPU once (``bpu->cpu``, to the first
     CPU segment reading it, or to the host); each BPU segment reading a value produced
-    elsewhere gets it once (``cpu->bpu``).
+    elsewhere gets it once (``cpu->bpu``). A graph input, or a value made by one of the
+    ``conversions`` nodes (the host's input conversion, :mod:`.conversion`), enters as an
+    I/O conversion (kind ``input``), not a transfer.
     """
     seg_of = {n: s.index for s in segments for n in s.nodes}
     unit_of = {s.index: s.unit for s in segments}
@@ -238,7 +243,7 @@ def find_transfers(view: GraphView, segments: Sequence[Segment], graph: ir.Graph
             transfers.append(Transfer(v.name, nbytes, src, dst, "bpu->cpu", elements, kind))
         for d in readers:
             if unit_of[d] == "bpu":
-                kind = "input" if p is None else "transfer"
+                kind = "input" if p is None or p.name in conversions else "transfer"
                 transfers.append(Transfer(v.name, nbytes, src, d, "cpu->bpu", elements, kind))
     return transfers
 
@@ -251,6 +256,7 @@ class Layout:
     segments: list[Segment]
     segment_of: dict[str, int]
     transfers: list[Transfer]
+    conversions: dict[str, str]  # the host's input conversion: node -> the graph input it converts
 
 
 def layout_of(view: GraphView, placement: dict[str, Unit], graph: ir.Graph) -> Layout:
@@ -261,4 +267,5 @@ def layout_of(view: GraphView, placement: dict[str, Unit], graph: ir.Graph) -> L
     for n in view.constants:
         if n.name in segment_of:
             full[n.name] = segments[segment_of[n.name]].unit
-    return Layout(full, segments, segment_of, find_transfers(view, segments, graph))
+    conversions = input_conversions(view, graph, full)
+    return Layout(full, segments, segment_of, find_transfers(view, segments, graph, conversions), conversions)

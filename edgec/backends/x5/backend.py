@@ -305,7 +305,7 @@ class X5Backend:
                 "dtype": self.dtype,
             },
             cpu={
-                "nodes": list(partition.placement.values()).count("cpu"),
+                "nodes": len(partition.cpu_nodes),
                 "ops": len(cpu_ops),
                 "subgraphs": partition.cpu_subgraphs,
                 "macs": sum(o.macs for o in cpu_ops),
@@ -317,6 +317,7 @@ class X5Backend:
                 "converted_bytes": sum(t.nbytes for t in estimate.transfers),  # read + written by the CPU
                 "ms": breakdown["transfers"],
                 "io_conversions": len(estimate.io),
+                "io_conversion_nodes": len(partition.input_conversions),  # the host's Cast of an integer input
                 "io_bytes": sum(t.nbytes for t in estimate.io),
                 "io_ms": breakdown["quantize"],
             },

@@ -41,7 +41,8 @@ def _rows(model: ir.Model, partition: PartitionResult) -> list[tuple[str, str, s
         reason = partition.reasons.get(node.name, "") if unit == "cpu" else ""
         if node.name in constants:
             reason = CONSTANT_NOTE
-        rows.append((node.name, node.op_type, unit.upper(), "" if seg is None else str(seg), reason))
+        shown = "HOST" if node.name in partition.input_conversions else unit.upper()  # an input's conversion
+        rows.append((node.name, node.op_type, shown, "" if seg is None else str(seg), reason))
     return rows
 
 
@@ -50,8 +51,10 @@ def placement_summary(partition: PartitionResult) -> str:
     and the cost decisions; the words are the compile report's (see :data:`TRANSFERS_NOTE`)."""
     units = list(partition.placement.values())
     io = partition.io_conversions
+    count = len(partition.input_conversions)
+    converts = f" ({count} more converting inputs on the host, with the I/O conversions)" if count else ""
     lines = [
-        f"nodes: {units.count('bpu')} on the BPU, {units.count('cpu')} on the CPU; "
+        f"nodes: {units.count('bpu')} on the BPU, {len(partition.cpu_nodes)} on the CPU{converts}; "
         f"BPU subgraphs: {partition.bpu_subgraphs}, CPU subgraphs: {partition.cpu_subgraphs}; "
         f"transfers: {len(partition.segment_transfers)} ({format_bytes(partition.transfer_bytes)}); "
         f"I/O conversions: {len(io)} ({format_bytes(sum(t.nbytes for t in io))})",

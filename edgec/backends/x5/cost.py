@@ -31,7 +31,7 @@ import onnx_ir as ir
 
 from edgec import ir as eir
 from edgec.analysis import node_macs, num_elements
-from edgec.backends.x5.estimate import Estimate, OpCost, TransferCost, build_timeline
+from edgec.backends.x5.estimate import HOST, Estimate, OpCost, TransferCost, build_timeline
 from edgec.backends.x5.hardware import Hardware, load_hardware
 from edgec.backends.x5.mac_array import node_fill
 from edgec.backends.x5.opclass import ACTIVATION_OPS, MAC_CLASSES, op_class
@@ -283,8 +283,11 @@ class CostModel:
                     fused[n.name] = fused.get(target, target)
         ops: list[OpCost] = []
         by_name: dict[str, OpCost] = {}
+        converts = partition.input_conversions if partition is not None else {}
         for n in nodes:
             cost = self.bpu_op(n, unit, fused.get(n.name)) if unit[n.name] == "bpu" else self.cpu_op(n)
+            if n.name in converts:  # the host's conversion of an input: with the I/O conversions
+                cost.unit = HOST
             cost.segment = segment_of.get(n.name)
             ops.append(cost)
             by_name[n.name] = cost
@@ -385,11 +388,8 @@ def _segment_index(nodes: list[ir.Node], unit: Mapping[str, str], partition: Par
 def _count_subgraphs(
     nodes: list[ir.Node], unit: Mapping[str, str], segment_of: Mapping[str, int], partition: PartitionResult | None
 ) -> dict[str, int]:
-    if partition is not None and partition.segments:
-        counts = {"bpu": 0, "cpu": 0}
-        for seg in partition.segments:
-            counts[seg.unit] = counts.get(seg.unit, 0) + 1
-        return counts
+    if partition is not None and partition.segments:  # a CPU segment that only converts inputs is I/O
+        return {"bpu": partition.bpu_subgraphs, "cpu": partition.cpu_subgraphs}
     seen: dict[str, set[int]] = {"bpu": set(), "cpu": set()}
     for n in nodes:
         if op_class(n) != "free":

@@ -9,11 +9,16 @@ from typing import Any
 
 import onnx_ir as ir
 
+#: The unit of the nodes that are the host's conversion of a graph input (placement.conversion).
+HOST = "host"
+
 
 @dataclass
 class OpCost:
     """The cost of one node on its unit. ``cycles`` are BPU cycles (BPU ops) or A55 cycles
-    (CPU ops); ``seconds`` is what the timeline uses."""
+    (CPU ops); ``seconds`` is what the timeline uses. ``unit`` is "bpu", "cpu", or
+    :data:`HOST` for a node of an input's conversion (an integer input's Cast: A55 cycles,
+    counted with the I/O conversions)."""
 
     name: str
     op_type: str
@@ -89,7 +94,9 @@ class Estimate:
 
     @property
     def quantize_s(self) -> float:
-        return sum(t.seconds for t in self.io)
+        """The I/O conversions: quantized inputs, dequantized outputs, and the host's nodes
+        that convert an input (its Cast) before it is quantized."""
+        return sum(t.seconds for t in self.io) + sum(o.seconds for o in self.ops_on(HOST))
 
     @property
     def bpu_cycles(self) -> int:
@@ -162,7 +169,7 @@ def build_timeline(
             add("transfer", f"{tr.direction} {tr.value}", tr.seconds, bytes=tr.nbytes, sync_s=tr.sync_s)
         for o in by_segment[s]:
             add(
-                o.unit,
+                "quantize" if o.unit == HOST else o.unit,
                 o.name,
                 o.seconds,
                 op_type=o.op_type,

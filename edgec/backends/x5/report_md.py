@@ -5,8 +5,14 @@ from __future__ import annotations
 
 from collections import defaultdict
 
-from edgec.backends.x5.estimate import Estimate
+from edgec.backends.x5.estimate import HOST, Estimate
 from edgec.placement import PartitionResult
+
+
+def _io_what(estimate: Estimate) -> str:
+    host = [o for o in estimate.ops_on(HOST) if o.op_type != "Constant"]
+    converts = f", {len(host)} host node(s) converting an input ({', '.join(sorted({o.op_type for o in host}))})"
+    return f"{len(estimate.io)} tensors" + (converts if host else "")
 
 
 def time_table(estimate: Estimate) -> str:
@@ -31,7 +37,7 @@ def time_table(estimate: Estimate) -> str:
             f"{len(estimate.transfers)} transfers, "
             f"{sum(t.nbytes for t in estimate.transfers) / 2**20:.2f} MiB converted",
         ),
-        ("I/O conversions (quantize inputs, dequantize outputs)", b["quantize"], f"{len(estimate.io)} tensors"),
+        ("I/O conversions (quantize inputs, dequantize outputs)", b["quantize"], _io_what(estimate)),
         ("runtime call", b["runtime"], ""),
     ]
     lines = ["| where | ms | share | what |", "|---|---:|---:|---|"]

@@ -16,7 +16,8 @@ dynamo fails; LeRobot ACT in both; ``--exporter both`` for every model):
   exported model in onnxruntime, on 3 held-out inputs (another seed);
 * ``sqnr_db``: the artifact's executable (integer-simulated BPU segments) against float
   onnxruntime on the same 3 held-out inputs, ``oracle_sqnr_db`` the artifact's QDQ model
-  (``quantized.onnx``) in onnxruntime on them, and the report's held-out ``report_sqnr_db`` (measured
+  (``quantized.onnx``) in onnxruntime on them, run as written (graph optimizations off: their fused
+  QDQ kernels requantize float weights), and the report's held-out ``report_sqnr_db`` (measured
   on the calibration samples the compile held out, ``report_sqnr_samples`` of them);
 * ``ort_sqnr_db``: onnxruntime's ``quantize_static`` (QDQ, QInt16 activations and weights,
   symmetric, MinMax, the same 8 calibration samples) run on the same held-out inputs with
@@ -194,7 +195,7 @@ def compiled(
     row["sqnr_db"] = round(sqnr_db(reference, [executable.run(s).outputs for s in held_out]), 2)
     qdq = artifact.path / "quantized.onnx"
     if qdq.exists():  # the QDQ oracle in onnxruntime, on the same held-out inputs
-        row["oracle_sqnr_db"] = round(sqnr_db(reference, run_float(qdq, held_out)), 2)
+        row["oracle_sqnr_db"] = round(sqnr_db(reference, run_float(qdq, held_out, optimize=False)), 2)
     quant = report.get("quantization") or {}
     row["dtype"] = quant.get("dtype") or bpu.get("dtype")
     row["report_sqnr_db"] = quant.get("output_sqnr_db")

@@ -95,7 +95,7 @@ def main(argv=None) -> int:
             model, "random", QuantizeOptions(progress=False, accuracy_samples=0, random_samples=args.samples)
         )
         x = eir.random_inputs(model, seed=1)
-        oracle = eir.session(result.qdq, optimize="basic")
+        oracle = eir.oracle_session(result.qdq)
         names = [o.name for o in oracle.get_outputs()]
         expected = dict(zip(names, oracle.run(names, x)))
         sim = IntegerSimulator(model, result.params)

@@ -155,7 +155,7 @@ def main(argv: list[str] | None = None) -> int:
             entry["compile_ratio"] = entry["compile_seconds"] / entry["ort_seconds"]
             entry["accept_compile"] = entry["compile_ratio"] <= 1.0
         entry["edgec_min_cosine"] = with_table.min_cosine
-        qdq_session = eir.session(result.qdq, optimize="basic")
+        qdq_session = eir.oracle_session(result.qdq)
         entry["edgec_sqnr_db"] = sqnr(reference, run_all(qdq_session, held_out))
         del qdq_session
         if not args.no_sim:
@@ -165,7 +165,7 @@ def main(argv: list[str] | None = None) -> int:
             sim_out = [sim.run(s) for s in held_out[:2]]
             entry["edgec_sim_sqnr_db"] = sqnr(reference[:2], sim_out)
             entry["edgec_qdq_sqnr_db_same_2"] = sqnr(
-                reference[:2], run_all(eir.session(result.qdq, optimize="basic"), held_out[:2])
+                reference[:2], run_all(eir.oracle_session(result.qdq), held_out[:2])
             )
         entry["sqnr_margin_db"] = entry["edgec_sqnr_db"] - entry["ort_sqnr_db"]
         entry["time_ratio"] = entry["edgec_seconds"] / entry["ort_seconds"]

@@ -1,9 +1,10 @@
 """Scales: symmetric (zero point 0) scales of activations, weights and biases.
 
 * activations: one scale per tensor, from the calibration method's threshold; with
-  ``max`` in int16 with headroom (twice the spread of the per-sample maxima, at least
-  an eighth of the max), and for a tensor whose range rests on few values with the spread
-  in any type; never above a bounded op's bound (:func:`activation_thresholds`);
+  ``max`` in int16 with headroom (the spread of the per-sample maxima, at least a fifth
+  of the max; an exponential's output: their ratio), and for a tensor whose range rests
+  on few values with the spread in any type; never above a bounded op's bound
+  (:func:`activation_thresholds`);
 * weights of Conv / Gemm / MatMul: one scale per output channel, values in
   [-qmax, qmax]; other float constants an integer op reads: one scale per tensor;
 * biases of Conv / Gemm, and the constant of an Add the plan folds into a Conv or
@@ -28,7 +29,7 @@ import numpy as np
 import onnx
 
 from edgec.errors import CalibrationError
-from edgec.quant.calibration.observers import FEW_VALUES, ZERO_THRESHOLD
+from edgec.quant.calibration.observers import FEW_VALUES, ZERO_THRESHOLD, AbsMaxObserver
 from edgec.quant.calibration.run import CalibrationStats
 from edgec.quant.dtypes import INT32_MAX, numpy_type, qmax
 from edgec.quant.graph import GraphView
@@ -175,10 +176,23 @@ MEAN_OPS = frozenset({"ReduceMean", "GlobalAveragePool", "AveragePool"})
 BOUNDED_OPS = {"Softmax": 1.0, "Sigmoid": 1.0, "Tanh": 1.0, "HardSigmoid": 1.0}
 #: int16 ``max``: the headroom over the calibrated max is this many spreads of the
 #: per-sample maxima, and at least INT16_HEADROOM of the max.
-INT16_SPREADS = 2.0
-INT16_HEADROOM = 0.125
+INT16_SPREADS = 1.0
+INT16_HEADROOM = 0.2
+#: Ops whose output is an exponential of their input: its maxima vary by a factor.
+EXPONENTIAL_OPS = frozenset({"Softmax", "Exp"})
 #: Per-sample maxima spread by more than this fraction of the max: the range is volatile.
 VOLATILE_SPREAD = 0.25
+
+
+def int16_max_threshold(obs: AbsMaxObserver, exponential: bool = False) -> float:
+    """int16 ``max``: the calibrated max plus headroom (the rule: :func:`activation_thresholds`);
+    ``exponential``: the tensor is an exponential's output (:data:`EXPONENTIAL_OPS`)."""
+    if not obs.samples:
+        return obs.amax
+    threshold = obs.amax + max(INT16_SPREADS * (obs.amax - obs.sample_low), INT16_HEADROOM * obs.amax)
+    if exponential and obs.sample_low > ZERO_THRESHOLD:
+        threshold = max(threshold, obs.amax * (obs.amax / obs.sample_low))
+    return threshold
 
 
 def activation_thresholds(
@@ -191,17 +205,27 @@ def activation_thresholds(
     samples must therefore hold on new inputs. A range taken as the samples' max is
     exceeded by the next sample's with probability 1/(samples + 1), so:
 
-    * ``max`` in int16 takes the max plus a headroom: :data:`INT16_SPREADS` (2) times the
+    * ``max`` in int16 takes the max plus a headroom: :data:`INT16_SPREADS` (1) times the
       spread of the per-sample maxima (max - smallest max), and at least
-      :data:`INT16_HEADROOM` (1/8) of the max. In int16 a step is 1/32767 of the range:
-      resolution is cheap (12.5% wider costs 1 dB of rounding noise, still near -85 dB),
-      while clipping on a new input costs far more (one element 2% over the range of a
-      conv output took its SQNR from 78 to 68 dB; spatial-softmax logits 3% over: 72 to
-      42 dB). One spread is not enough: on 6 samples, the next input's max lay 1.2 to 1.4
-      spreads above the max for convs, 2 for a diffusion UNet's FiLM product; and where
-      the maxima barely vary (an attention output's by 0.4%), 1.3% above. (A quarter of
-      the max instead of an eighth cost 1.2 to 2.4 dB on models that never clip.) int8,
-      whose steps are 256 times coarser, keeps the plain max;
+      :data:`INT16_HEADROOM` (1/5) of the max; an exponential's output (Softmax, Exp:
+      :data:`EXPONENTIAL_OPS`) at least the max times the ratio of the largest to the
+      smallest per-sample max, as its maxima vary by a factor (an input max higher by d
+      multiplies it by e^d). In int16 a step is 1/32767 of the range: resolution is cheap
+      (a fifth wider costs 1.6 dB of rounding noise, still near -85 dB), while clipping on
+      a new input costs far more (one element 2% over the range of a conv output took its
+      SQNR from 78 to 68 dB; spatial-softmax logits 3% over: 72 to 42 dB). Measured on 6
+      calibration samples of six corpus models (about 420 tensors, 5 new inputs each):
+      where the maxima spread by more than a fifth of the max, a new input's max rose at
+      most 1.3 spreads above it (attention logits), mostly less than one; where they
+      spread less, up to 21% above it (ViT-tiny's residual stream and qkv product: 6
+      maxima within 2% to 4% of each other): the spread of a few maxima then says
+      little, hence the floor; ACT's attention probabilities reached 1.49 times the max
+      with maxima 0.64 to 1 of it (a ratio of 1.55). Two spreads instead of one cost 2 to
+      5 dB where the maxima vary widely and new inputs stay within them (a small ACT-like
+      policy whose output follows a 14-element state: maxima 0.58 to 1 of the max, new
+      inputs at most 1.01). What no rule on few samples covers: a max that depends on one
+      input scalar (a diffusion UNet's FiLM product of the timestep: 6 maxima 1.7 to 2.6,
+      the next 4.3). int8, whose steps are 256 times coarser, keeps the plain max;
     * a sparse tensor (``AbsMaxObserver.few_values``: a normalization's per-group mean,
       variance, std) takes the spread whatever the method or type: its max is the max of
       few draws, and one group's statistic saturating scales a whole group wrong;
@@ -220,10 +244,12 @@ def activation_thresholds(
         if obs is not None and obs.few_values():
             sparse.append(name)
         if obs is not None and (obs.few_values() or (method == "max" and info["dtype"] == "int16")):
-            thresholds[name] = obs.headroom_threshold()
             if method == "max" and info["dtype"] == "int16":
-                spread = obs.amax - obs.sample_low if obs.samples else 0.0
-                thresholds[name] = obs.amax + max(INT16_SPREADS * spread, INT16_HEADROOM * obs.amax)
+                producer = g.producer.get(name)
+                exponential = producer is not None and producer.op_type in EXPONENTIAL_OPS
+                thresholds[name] = int16_max_threshold(obs, exponential)
+            else:
+                thresholds[name] = obs.headroom_threshold()
             headroom.append(name)
         else:
             thresholds[name] = stats.threshold(name, method, qmax(info["dtype"]), percentile)
@@ -271,7 +297,7 @@ def calibration_warnings(stats: CalibrationStats, sparse: Sequence[str], tensors
         messages.append(
             f"{len(volatile)} tensor(s) have per-sample maxima that vary by more than {VOLATILE_SPREAD:.0%} of their "
             f"max, e.g. '{volatile[0]}' ({obs.sample_low:.4g} to {obs.amax:.4g} over {obs.samples} samples): new "
-            "inputs may well exceed their ranges (the int16 headroom is twice that spread); more calibration samples, covering "
+            "inputs may well exceed their ranges (the int16 headroom is one spread); more calibration samples, covering "
             "the inputs the model will see, make them reliable"
         )
     return messages

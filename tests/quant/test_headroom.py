@@ -11,7 +11,7 @@ from quant_models import as_ir, samples
 
 from edgec.quant import QuantizeOptions, quantize_model
 from edgec.quant.calibration import AbsMaxObserver
-from edgec.quant.scales import INT16_HEADROOM, INT16_SPREADS, VOLATILE_SPREAD
+from edgec.quant.scales import INT16_HEADROOM, INT16_SPREADS, VOLATILE_SPREAD, int16_max_threshold
 
 
 def group_norm_model() -> onnx.ModelProto:
@@ -76,7 +76,7 @@ def test_observer_headroom_is_the_spread_of_the_per_sample_maxima():
 
 
 def test_int16_max_takes_headroom_and_int8_the_plain_max():
-    """int16: the max plus twice the spread of the per-sample maxima, at least an eighth of the max."""
+    """int16: the max plus the spread of the per-sample maxima, at least a fifth of the max."""
     proto = group_norm_model()
     maxima = per_sample_amax(proto, "c")
     expected = max(maxima) + max(INT16_SPREADS * (max(maxima) - min(maxima)), INT16_HEADROOM * max(maxima))
@@ -162,3 +162,42 @@ def test_volatile_ranges_warn():
     warnings = quantize_model(as_ir(proto), scaled, QuantizeOptions(progress=False, accuracy_samples=0)).params.warnings
     (message,) = [w for w in warnings if "per-sample maxima that vary by more than 25%" in w]
     assert message.startswith("2 tensor(s)") and ("'x'" in message or "'logits'" in message)  # not p: bounded
+
+
+def exp_model() -> onnx.ModelProto:
+    """x[1, 4, 8, 8] -> Conv -> Exp -> Conv: an exponential whose maxima vary by a factor."""
+    rng = np.random.default_rng(11)
+    inits = [
+        numpy_helper.from_array((rng.standard_normal((4, 4, 1, 1)) * 0.8).astype(np.float32), "w1"),
+        numpy_helper.from_array((rng.standard_normal((2, 4, 1, 1)) * 0.5).astype(np.float32), "w2"),
+    ]
+    nodes = [
+        helper.make_node("Conv", ["x", "w1"], ["logits"], name="conv1"),
+        helper.make_node("Exp", ["logits"], ["e"], name="exp"),
+        helper.make_node("Conv", ["e", "w2"], ["y"], name="conv2"),
+    ]
+    graph = helper.make_graph(
+        nodes,
+        "exp",
+        [helper.make_tensor_value_info("x", TensorProto.FLOAT, [1, 4, 8, 8])],
+        [helper.make_tensor_value_info("y", TensorProto.FLOAT, [1, 2, 8, 8])],
+        initializer=inits,
+    )
+    return helper.make_model(graph, opset_imports=[helper.make_opsetid("", 18)], ir_version=8)
+
+
+def test_an_exponentials_headroom_is_the_ratio_of_its_maxima():
+    """Exp's maxima vary by a factor: int16 max takes max * (max / smallest max) when that is more
+    than the spread rule gives; its input (a conv) keeps the spread rule."""
+    proto = exp_model()
+    params = quantize(proto).params
+    e, logits = per_sample_amax(proto, "e"), per_sample_amax(proto, "logits")
+    spread_rule = max(e) + max(INT16_SPREADS * (max(e) - min(e)), INT16_HEADROOM * max(e))
+    assert max(e) / min(e) > 1.5 and max(e) * max(e) / min(e) > spread_rule  # the ratio decides here
+    assert abs(params.scale("e") * 32767 / (max(e) * max(e) / min(e)) - 1) < 1e-5
+    expected = max(logits) + max(INT16_SPREADS * (max(logits) - min(logits)), INT16_HEADROOM * max(logits))
+    assert abs(params.scale("logits") * 32767 / expected - 1) < 1e-5
+    obs = AbsMaxObserver()
+    for amax in (1.0, 2.0):
+        obs.update_amax(amax, 4096)
+    assert int16_max_threshold(obs) == 3.0 and int16_max_threshold(obs, exponential=True) == 4.0

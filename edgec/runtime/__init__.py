@@ -11,10 +11,12 @@ can also be built directly. Every command the loop sends is a finite vector of t
 robot's length, and an exception that ends ``run`` is preceded by the safe action.
 """
 
+from .blending import AgeEnsemble, CrossFade
 from .clocks import Constant, Normal, Predicted, Scripted, Uniform, VirtualClock, WallClock
 from .deployment import DiffusionChunkPolicy, DiffusionDeployment, load_deployment
 from .diffusion import DenoisingConfig, DenoisingLoop
 from .lerobot_policy import LeRobotPolicy
+from .lookahead import StateLookahead, lookahead_state
 from .loop import ControlLoop, LoopConfig, NullRobot, Robot
 from .metrics import Fault, LoopReport, smoothness
 from .policy import (
@@ -44,12 +46,14 @@ from .schedulers import (
 
 __all__ = [
     "TEDA",
+    "AgeEnsemble",
     "Aggregation",
     "ArtifactPolicy",
     "CallablePolicy",
     "Chunk",
     "Constant",
     "ControlLoop",
+    "CrossFade",
     "DenoisingConfig",
     "DenoisingLoop",
     "DiffusionChunkPolicy",
@@ -72,6 +76,7 @@ __all__ = [
     "Robot",
     "Scheduler",
     "Scripted",
+    "StateLookahead",
     "StepAction",
     "Synchronous",
     "TemporalEnsemble",
@@ -82,5 +87,6 @@ __all__ = [
     "as_policy",
     "delay_from_rates",
     "load_deployment",
+    "lookahead_state",
     "smoothness",
 ]

@@ -40,6 +40,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import multiprocessing as mp
 import os
 import re
@@ -115,6 +116,7 @@ def scenarios(
         out.append(Scenario(f"X5 ensemble @{tag}", "X5", "ensemble", X5_T1, t2, source))
         out.append(Scenario(f"X5 TEDA @{tag}", "X5", "teda", X5_T1, t2, source))
     if only:
+        out += extra_scenarios(paper_s, paper_source)
         out = [s for s in out + DIAGNOSTICS if any(s.name.startswith(o) or s.name == o for o in only)]
     return out
 
@@ -129,8 +131,10 @@ def with_m(scns: list[Scenario], m: float, overrides: list[str]) -> list[Scenari
         if not sep or name not in {s.name for s in scns}:
             raise SystemExit(f"--m-for {item!r}: expected SCENARIO=M, SCENARIO one of {[s.name for s in scns]}")
         chosen[name] = float(value)
-    return [dataclasses.replace(s, m=chosen.get(s.name, m)) if s.scheduler in ("ensemble", "teda") else s for s in scns]
+    return [dataclasses.replace(s, m=chosen.get(s.name, m)) if s.scheduler in ENSEMBLING else s for s in scns]
 
+
+ENSEMBLING = ("ensemble", "teda", "age", "age+look")  # the schedulers that take an m
 
 #: Not part of the comparison; run by name (``--scenarios "float sync"``) to tell what a
 #: scheduler does to the policy without any latency: the float model, t1 = t2 = 0.
@@ -139,6 +143,19 @@ DIAGNOSTICS = [
     Scenario("float chunk, no latency", "PC", "chunk", 0.0, 0.0, "none (diagnostic)"),
     Scenario("float ensemble, no latency", "PC", "ensemble", 0.0, 0.0, "none (diagnostic)"),
 ]
+
+
+def extra_scenarios(paper_s: float | None, paper_source: str) -> list[Scenario]:
+    """Asynchronous schedulers beyond the paper's TEDA (``edgec.runtime.blending``), run by
+    name (``--scenarios "X5 age+look @paper"``): ``age`` is ``AgeEnsemble(m, fade_out)``,
+    ``xfade`` ``CrossFade(window)``; ``+look``: the policy gets the state expected when its
+    chunk starts (``StateLookahead``) and the chunk is read as planned from there."""
+    if paper_s is None:
+        return []
+    return [
+        Scenario(f"X5 {name} @paper", "X5", name, X5_T1, paper_s, paper_source)
+        for name in ("age", "age+look", "xfade", "xfade+look")
+    ]
 
 
 # ----------------------------------------------------------------------------- worker
@@ -188,8 +205,11 @@ def run_episode(scn: Scenario, seed: int, cfg: dict, plot: str | None = None) ->
     """One episode of ``scn`` from ``seed``: the robot's result plus the loop's figures."""
     from edgec.runtime import (
         TEDA,
+        AgeEnsemble,
         ControlLoop,
+        CrossFade,
         LoopConfig,
+        StateLookahead,
         Synchronous,
         TemporalEnsemble,
         VirtualClock,
@@ -199,16 +219,22 @@ def run_episode(scn: Scenario, seed: int, cfg: dict, plot: str | None = None) ->
     robot = _robot(cfg["task"], cfg["render"])
     robot.reset(seed)
     m = scn.m if scn.m is not None else cfg["m"]
+    look = math.ceil((scn.t1 + scn.t2) / PERIOD_S - 1e-9) if scn.scheduler.endswith("+look") else 0
     scheduler = {
         "ensemble": lambda: TemporalEnsemble(m=m),
         "synchronous": lambda: Synchronous(),
         "chunk": lambda: Synchronous(actions_per_inference=cfg["chunk"]),
         "teda": lambda: TEDA(m=m),
+        "age": lambda: AgeEnsemble(m=m, fade_out=cfg.get("fade_out", 0)),
+        "age+look": lambda: AgeEnsemble(m=m, fade_out=cfg.get("fade_out", 0), lookahead=look),
+        "xfade": lambda: CrossFade(window=cfg.get("window", 4)),
+        "xfade+look": lambda: CrossFade(window=cfg.get("window", 4), lookahead=look),
     }[scn.scheduler]()
     clock = VirtualClock(
         predict_s=scn.t2, observe_s=scn.t1, communicate_s=T3_S, execute_s=T4_S, on_advance=robot.advance
     )
-    loop = ControlLoop(_policy(scn, cfg), scheduler, clock, robot, LoopConfig(keep_chunks=plot is not None))
+    policy = StateLookahead(_policy(scn, cfg)) if look else _policy(scn, cfg)
+    loop = ControlLoop(policy, scheduler, clock, robot, LoopConfig(keep_chunks=plot is not None))
     report = loop.run(cfg["steps"])
     s = report.summary()
     if plot:
@@ -217,7 +243,7 @@ def run_episode(scn: Scenario, seed: int, cfg: dict, plot: str | None = None) ->
     res.update(
         {
             "scenario": scn.name,
-            "m": m if scn.scheduler in ("ensemble", "teda") else None,
+            "m": m if scn.scheduler in ENSEMBLING else None,
             "steps": s["steps"],
             "time_per_step_s": s["time_per_step_s"],
             "t1_s": s["t1_s"],
@@ -397,6 +423,8 @@ def episode_config(args: argparse.Namespace, m: float, plot_dims: list[int] | No
         "render": read_render(args.data, args.task),
         "plot_dims": plot_dims or [],
         "chunk": chunk_size(args.artifact),
+        "fade_out": getattr(args, "fade_out", 0),
+        "window": getattr(args, "window", 4),
     }
 
 
@@ -428,6 +456,8 @@ def main(argv=None) -> int:
         default=[7, 8, 9, 13],
         help="action dims in the chunk plots (default: right arm waist, shoulder, elbow, gripper)",
     )
+    ap.add_argument("--fade-out", type=int, default=0, help="AgeEnsemble's fade-out (steps; scenarios 'X5 age...')")
+    ap.add_argument("--window", type=int, default=4, help="CrossFade's window (steps; scenarios 'X5 xfade...')")
     ap.add_argument("--resume", action="store_true")
     args = ap.parse_args(argv)
 

@@ -46,7 +46,13 @@ def plot(rows: list[dict], task: str, scheduler: str, path: Path) -> None:
 def main(argv=None) -> int:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     add_episode_args(ap, seed=1000, episodes=10, steps=400)
-    ap.add_argument("--scheduler", choices=("teda", "synchronous"), default="teda")
+    ap.add_argument(
+        "--scheduler",
+        choices=("teda", "synchronous", "ensemble", "age", "age+look", "xfade", "xfade+look"),
+        default="teda",
+    )
+    ap.add_argument("--fade-out", type=int, default=0, help="AgeEnsemble's fade-out (steps)")
+    ap.add_argument("--window", type=int, default=4, help="CrossFade's window (steps)")
     ap.add_argument("--t2", type=float, nargs="+", default=[0.002, 0.02, 0.04, 0.06, 0.088])
     ap.add_argument("--m", type=float, default=0.01, help="ensemble weight exp(-m i) (TEDA)")
     args = ap.parse_args(argv)

@@ -27,7 +27,15 @@ import time
 from pathlib import Path
 
 import numpy as np
-from evaluate import add_episode_args, artifact_latency, episode_config, run_and_log, scenarios
+from evaluate import (
+    ENSEMBLING,
+    add_episode_args,
+    artifact_latency,
+    episode_config,
+    extra_scenarios,
+    run_and_log,
+    scenarios,
+)
 
 
 def main(argv=None) -> int:
@@ -38,14 +46,17 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--paper-artifact", default=None, help="x5 artifact of zoo:act (for the @paper rows)")
     ap.add_argument("--m", type=float, nargs="+", default=[0.01, 0.03, 0.1, 0.3])
+    ap.add_argument("--fade-out", type=int, default=0, help="AgeEnsemble's fade-out (steps; scenarios 'X5 age...')")
     args = ap.parse_args(argv)
 
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
     paper_s = artifact_latency(args.paper_artifact) if args.paper_artifact else None
     trained_s = artifact_latency(args.artifact)
-    found = [s for s in scenarios(trained_s or 0.0, paper_s, "x5 estimate, zoo:act") if s.name == args.scenario]
-    if not found or found[0].scheduler not in ("ensemble", "teda"):
+    source = "x5 estimate, zoo:act"
+    every = scenarios(trained_s or 0.0, paper_s, source) + extra_scenarios(paper_s, source)
+    found = [s for s in every if s.name == args.scenario]
+    if not found or found[0].scheduler not in ENSEMBLING:
         raise SystemExit(
             f"--scenario {args.scenario!r}: not an ensembling scenario of evaluate.py "
             "(the @paper ones need --paper-artifact)"

@@ -8,7 +8,8 @@ dropped) and differ in how the chunks covering a step are combined:
   steps between the chunks' observations, not in arrival order, so one ``m`` means the
   same at any delay D (TEDA's ``exp(-m i)`` per chunk decays D times slower per step of
   age when a chunk comes every D steps); each chunk's weight also ramps down over its
-  last ``fade_out`` actions, so a chunk running out does not step the command.
+  last ``fade_out`` actions, so a chunk running out does not step the command, and
+  ``smooth`` averages the plan over a window centred on the step;
 - :class:`CrossFade`: the newest chunk takes over, linearly over ``window`` steps from
   its first usable action (``window = 1``: at once, as :class:`NaiveAsync`).
 
@@ -119,20 +120,30 @@ class AgeEnsemble(_Async):
     ``age`` is how many steps older a chunk's observation is than the newest covering the
     step; ``m > 0`` favours older chunks (ACT's sign), ``m = 0`` is a plain mean, ``m < 0``
     favours newer ones. A chunk's last ``fade_out`` actions get weights ``f/(fade_out+1)``
-    for ``f = fade_out .. 1``, so its share falls to zero before it ends.
+    for ``f = fade_out .. 1``, so its share falls to zero before it ends. ``smooth = h``
+    executes the mean of that weighted mean over steps ``t - h .. t + h`` (the past as it
+    was computed at each step, the future as planned now): a box filter centred on the
+    step, so a change in the plan (a chunk running out) becomes a ramp over ``2h + 1``
+    steps without delaying the motion.
     """
 
     m: float = 0.1
     fade_out: int = 0
+    smooth: int = 0
 
     def __post_init__(self) -> None:
         super().__post_init__()
-        if self.fade_out < 0:
-            raise RuntimeConfigError(f"fade_out must be >= 0, got {self.fade_out}")
+        if self.fade_out < 0 or self.smooth < 0:
+            raise RuntimeConfigError(f"fade_out and smooth must be >= 0, got {self.fade_out}, {self.smooth}")
         if not math.isfinite(self.m):
             raise RuntimeConfigError(f"m must be finite, got {self.m}")
+        self._history: dict[int, np.ndarray] = {}
 
-    def action(self, step: int) -> StepAction | None:
+    def reset(self) -> None:
+        super().reset()
+        self._history = {}
+
+    def _mean(self, step: int) -> StepAction | None:
         live = self._covering(step)
         if not live:
             return None
@@ -146,6 +157,28 @@ class AgeEnsemble(_Async):
         mean = (w[:, None] * rows).sum(axis=0) / w.sum()
         mean = np.clip(mean, rows.min(axis=0), rows.max(axis=0))  # a convex mean, rounding aside
         return StepAction(mean, len(live), max(c.observed for c in live))
+
+    def action(self, step: int) -> StepAction | None:
+        here = self._mean(step)
+        if here is None or not self.smooth:
+            return here
+        values = []
+        for s in range(step - self.smooth, step + self.smooth + 1):
+            if s in self._history:
+                values.append(self._history[s])
+            elif s >= step:
+                a = here if s == step else self._mean(s)
+                if a is not None:
+                    values.append(a.action)
+        return StepAction(np.mean(values, axis=0), here.ensemble_size, here.newest_stamp)
+
+    def end_step(self, step: int) -> None:
+        if self.smooth:
+            here = self._mean(step)
+            if here is not None:
+                self._history[step] = here.action
+            self._history.pop(step - self.smooth, None)
+        super().end_step(step)
 
 
 @dataclass

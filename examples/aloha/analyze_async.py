@@ -17,8 +17,10 @@ of observation age for the ``age`` ones; ``--m`` sets TEDA's):
 - ``fresh-ens`` / ``fresh-latest``: no latency at all (t1 = t2 = 0, the loop waits zero
   time) but a chunk only every D steps, D the variant's latency's delay, ensembled as
   TEDA does / newest only: TEDA's chunk pattern without stale observations;
-- ``age``: :class:`~edgec.runtime.AgeEnsemble` (``--age-m``, ``--fade-out``);
+- ``age``: :class:`~edgec.runtime.AgeEnsemble` (``--age-m``, ``--fade-out``, ``--smooth``);
   ``xfade``: :class:`~edgec.runtime.CrossFade` (``--window``);
+- ``NAME:key=value,...`` sets options for one variant (``teda:m=0.1``,
+  ``age:age_m=0.1,smooth=3``);
 - a ``+look`` suffix (``age+look``, ``xfade+look``, ``naive+look``): the policy gets the
   state expected when its chunk starts (:class:`~edgec.runtime.StateLookahead`) and the
   chunk is read as planned from there (``lookahead = D``).
@@ -33,6 +35,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import re
 import time
 from pathlib import Path
 
@@ -66,8 +69,19 @@ def delay_steps(t2: float) -> int:
     return max(1, math.ceil((X5_T1 + t2) / PERIOD_S - 1e-9))
 
 
+OPTIONS = {"m": "m", "age_m": "age_m", "fade": "fade_out", "smooth": "smooth", "window": "window"}
+
+
 def make(variant: str, t2: float, args) -> tuple[object, float, float, bool]:
-    """(scheduler, t1, t2, wrap the policy in StateLookahead) for one variant."""
+    """(scheduler, t1, t2, wrap the policy in StateLookahead) for one variant.
+
+    ``NAME:key=value,...`` overrides options for this variant (keys m, age_m, fade, smooth, window).
+    """
+    variant, _, opts = variant.partition(":")
+    args = argparse.Namespace(**vars(args))
+    for item in filter(None, opts.split(",")):
+        key, _, value = item.partition("=")
+        setattr(args, OPTIONS[key], type(getattr(args, OPTIONS[key]))(value))
     base, look = variant.removesuffix("+look"), variant.endswith("+look")
     d = delay_steps(t2)
     shift = d if look else 0
@@ -80,7 +94,7 @@ def make(variant: str, t2: float, args) -> tuple[object, float, float, bool]:
         sched.every = d
         return sched, 0.0, 0.0, False
     if base == "age":
-        return AgeEnsemble(m=args.age_m, fade_out=args.fade_out, lookahead=shift), X5_T1, t2, look
+        return AgeEnsemble(m=args.age_m, fade_out=args.fade_out, smooth=args.smooth, lookahead=shift), X5_T1, t2, look
     if base == "xfade":
         return CrossFade(window=args.window, lookahead=shift), X5_T1, t2, look
     raise SystemExit(f"unknown variant {variant!r}")
@@ -210,6 +224,7 @@ def main(argv=None) -> int:
     ap.add_argument("--m", type=float, default=1.0, help="TEDA's m (per chunk)")
     ap.add_argument("--age-m", type=float, default=0.1, help="AgeEnsemble's m (per step of observation age)")
     ap.add_argument("--fade-out", type=int, default=0)
+    ap.add_argument("--smooth", type=int, default=0, help="AgeEnsemble's smoothing half-width (steps)")
     ap.add_argument("--window", type=int, default=4, help="CrossFade's window (steps)")
     ap.add_argument("--plot-dims", type=int, nargs="*", default=[1, 2, 6, 7, 8, 13])
     ap.add_argument("--data", default=None)
@@ -234,7 +249,7 @@ def main(argv=None) -> int:
         variant, _, tag = spec.partition("@")
         t2 = latency[tag] if tag in latency else float(tag) / 1e3
         for i, seed in enumerate(range(args.seed, args.seed + args.episodes)):
-            slug = spec.replace("@", "_").replace("+", "_")
+            slug = re.sub(r"[^A-Za-z0-9]+", "_", spec).strip("_")
             res = run(variant, tag, t2, seed, cfg, args, out / f"chunks_{slug}.png" if i == 0 else None)
             res["t2_s"] = t2
             rows.append(res)

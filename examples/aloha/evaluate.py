@@ -147,7 +147,7 @@ DIAGNOSTICS = [
 
 def extra_scenarios(paper_s: float | None, paper_source: str) -> list[Scenario]:
     """Asynchronous schedulers beyond the paper's TEDA (``edgec.runtime.blending``), run by
-    name (``--scenarios "X5 age+look @paper"``): ``age`` is ``AgeEnsemble(m, fade_out)``,
+    name (``--scenarios "X5 age+look @paper"``): ``age`` is ``AgeEnsemble(m, fade_out, smooth)``,
     ``xfade`` ``CrossFade(window)``; ``+look``: the policy gets the state expected when its
     chunk starts (``StateLookahead``) and the chunk is read as planned from there."""
     if paper_s is None:
@@ -225,8 +225,10 @@ def run_episode(scn: Scenario, seed: int, cfg: dict, plot: str | None = None) ->
         "synchronous": lambda: Synchronous(),
         "chunk": lambda: Synchronous(actions_per_inference=cfg["chunk"]),
         "teda": lambda: TEDA(m=m),
-        "age": lambda: AgeEnsemble(m=m, fade_out=cfg.get("fade_out", 0)),
-        "age+look": lambda: AgeEnsemble(m=m, fade_out=cfg.get("fade_out", 0), lookahead=look),
+        "age": lambda: AgeEnsemble(m=m, fade_out=cfg.get("fade_out", 0), smooth=cfg.get("smooth", 0)),
+        "age+look": lambda: AgeEnsemble(
+            m=m, fade_out=cfg.get("fade_out", 0), smooth=cfg.get("smooth", 0), lookahead=look
+        ),
         "xfade": lambda: CrossFade(window=cfg.get("window", 4)),
         "xfade+look": lambda: CrossFade(window=cfg.get("window", 4), lookahead=look),
     }[scn.scheduler]()
@@ -424,6 +426,7 @@ def episode_config(args: argparse.Namespace, m: float, plot_dims: list[int] | No
         "plot_dims": plot_dims or [],
         "chunk": chunk_size(args.artifact),
         "fade_out": getattr(args, "fade_out", 0),
+        "smooth": getattr(args, "smooth", 0),
         "window": getattr(args, "window", 4),
     }
 
@@ -457,6 +460,7 @@ def main(argv=None) -> int:
         help="action dims in the chunk plots (default: right arm waist, shoulder, elbow, gripper)",
     )
     ap.add_argument("--fade-out", type=int, default=0, help="AgeEnsemble's fade-out (steps; scenarios 'X5 age...')")
+    ap.add_argument("--smooth", type=int, default=0, help="AgeEnsemble's smoothing half-width (steps)")
     ap.add_argument("--window", type=int, default=4, help="CrossFade's window (steps; scenarios 'X5 xfade...')")
     ap.add_argument("--resume", action="store_true")
     args = ap.parse_args(argv)

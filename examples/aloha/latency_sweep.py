@@ -51,6 +51,7 @@ def main(argv=None) -> int:
         choices=("teda", "synchronous", "ensemble", "age", "age+look", "xfade", "xfade+look"),
         default="teda",
     )
+    ap.add_argument("--smooth", type=int, default=0, help="AgeEnsemble's smoothing half-width (steps)")
     ap.add_argument("--fade-out", type=int, default=0, help="AgeEnsemble's fade-out (steps)")
     ap.add_argument("--window", type=int, default=4, help="CrossFade's window (steps)")
     ap.add_argument("--t2", type=float, nargs="+", default=[0.002, 0.02, 0.04, 0.06, 0.088])

@@ -46,6 +46,7 @@ def main(argv=None) -> int:
     )
     ap.add_argument("--paper-artifact", default=None, help="x5 artifact of zoo:act (for the @paper rows)")
     ap.add_argument("--m", type=float, nargs="+", default=[0.01, 0.03, 0.1, 0.3])
+    ap.add_argument("--smooth", type=int, default=0, help="AgeEnsemble's smoothing half-width (steps)")
     ap.add_argument("--fade-out", type=int, default=0, help="AgeEnsemble's fade-out (steps; scenarios 'X5 age...')")
     args = ap.parse_args(argv)
 

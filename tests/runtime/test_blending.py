@@ -183,3 +183,33 @@ def test_state_lookahead_feeds_the_policy_the_state_at_the_chunk_start():
         assert context.delay == 3 and len(context.leftover) > 3
         assert qpos[0] == pytest.approx(7.0 + context.leftover[3][0] - context.leftover[0][0])
     assert not any(p.dropped for p in report.predictions)
+
+
+def test_smooth_turns_a_plan_step_into_a_centred_ramp():
+    from edgec.runtime import Chunk
+
+    sched = AgeEnsemble(m=0.0, smooth=2)
+    sched.on_chunk(Chunk(0, np.r_[np.zeros(6), np.ones(14)][:, None], warmup=True), 0)
+    out = []
+    for t in range(12):
+        out.append(sched.action(t).action[0])
+        sched.end_step(t)
+    # the plan steps from 0 to 1 at step 6; a box of 5 steps centred on each step, nothing delayed
+    np.testing.assert_allclose(out[:10], [0, 0, 0, 0, 0.2, 0.4, 0.6, 0.8, 1.0, 1.0])
+    plain = AgeEnsemble(m=0.3)
+    assert plain.smooth == 0
+
+
+@pytest.mark.parametrize("latencies", LATENCIES)
+def test_smooth_is_the_box_mean_of_the_unsmoothed_commands_when_the_plan_holds(latencies):
+    # chunks that agree (one global trajectory): the plan never changes, so the window is the raw commands'
+    class Global(Policy):
+        def predict(self, obs, context):
+            return Prediction(np.sin(0.3 * (context.stamp + np.arange(12)))[:, None])
+
+    raw = simulate(AgeEnsemble(m=0.2), policy=Global(), latencies=latencies)
+    smooth = simulate(AgeEnsemble(m=0.2, smooth=2), policy=Global(), latencies=latencies)
+    a, b = raw.actions[:, 0], smooth.actions[:, 0]
+    for t in range(2, len(a) - 2):
+        if np.isfinite(a[t - 2 : t + 3]).all():
+            assert b[t] == pytest.approx(a[t - 2 : t + 3].mean(), abs=1e-9)

@@ -56,6 +56,14 @@ EXPECTED_SKIPS = {
         "examples/aloha/README.md",
         '# the ensemble\'s m, per scenario, on validation seeds 2000-2007 (section "Choosing m")',
     ),
+    (
+        "examples/aloha/README.md",
+        'A="--task transfer_cube --artifact out/aloha/transfer_cube/x5 --paper-artifact out/aloha/act-x5"',
+    ),
+    (
+        "examples/aloha/README.md",
+        "python examples/aloha/evaluate.py --task transfer_cube --artifact out/aloha/transfer_cube/x5 \\",
+    ),
     ("examples/plugin/README.md", "pip install -e examples/plugin"),
     ("README.md", 'pip install -e ".[torch,lerobot]"'),
     (

@@ -64,6 +64,10 @@ EXPECTED_SKIPS = {
         "examples/aloha/README.md",
         "python examples/aloha/evaluate.py --task transfer_cube --artifact out/aloha/transfer_cube/x5 \\",
     ),
+    (
+        "examples/aloha/README.md",
+        "python examples/aloha/latency_sweep.py --task transfer_cube --artifact out/aloha/transfer_cube/x5 \\",
+    ),
     ("examples/plugin/README.md", "pip install -e examples/plugin"),
     ("README.md", 'pip install -e ".[torch,lerobot]"'),
     (

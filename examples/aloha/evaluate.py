@@ -198,7 +198,7 @@ def _robot(task: str, render: dict):
     from edgec.sim.aloha import RenderConfig
     from edgec.sim.robot import AlohaRobot
 
-    key = ("robot", task)
+    key = ("robot", task, json.dumps(render, sort_keys=True))  # a robot per render setting
     if key not in _CACHE:
         _CACHE[key] = AlohaRobot(task, RenderConfig(**render))
     return _CACHE[key]

@@ -28,11 +28,15 @@ def export() -> None:
     help="ACT: the ONNX file; Diffusion Policy: a directory (encoder.onnx, unet.onnx, diffusion.json).",
 )
 def export_lerobot(path: Path, output: Path) -> None:
-    """Export the LeRobot checkpoint PATH (config.json + model.safetensors; act or diffusion)."""
-    from edgec.frontends.lerobot.export import export_checkpoint
+    """Export the LeRobot checkpoint PATH (config.json + model.safetensors; act or diffusion).
 
-    exported = export_checkpoint(path, output)
-    for part, file in exported.files.items():
+    The export is kept in edgec's cache (by the checkpoint's content), where `edgec compile
+    lerobot:PATH` finds it."""
+    from edgec.frontends.lerobot.checkpoint import read_checkpoint
+    from edgec.frontends.lerobot.export import cached_export, copy_export
+
+    exported = cached_export(read_checkpoint(path), status=lambda message: click.echo(message, err=True))
+    for part, file in copy_export(exported, output).items():
         click.echo(f"{part}: {file} ({exported.exporter[part]} exporter)")
 
 

@@ -26,8 +26,13 @@ def is_spec(spec: str | os.PathLike) -> bool:
 
 
 def spec_name(spec: str, path: Path) -> str:
-    """The model's name for a spec resolved to ``path``: the zoo name, else the file's stem."""
-    return zoo_name(spec) if is_zoo(spec) else path.stem
+    """The model's name for a spec resolved to ``path``: the zoo name, a LeRobot checkpoint's
+    directory name, else the file's stem."""
+    if is_zoo(spec):
+        return zoo_name(spec)
+    if spec.startswith(LEROBOT_PREFIX):
+        return Path(spec[len(LEROBOT_PREFIX) :]).resolve().name or path.stem
+    return path.stem
 
 
 def zoo_name(spec: str) -> str:

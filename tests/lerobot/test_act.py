@@ -12,15 +12,15 @@ from lerobot_helpers import needs_lerobot
 pytestmark = needs_lerobot
 
 
-def test_export_matches_predict_action_chunk(act_checkpoint, tmp_path):
+def test_export_matches_predict_action_chunk(act_checkpoint):
     import onnxruntime as ort
 
     from edgec.frontends.lerobot.act import example_inputs
     from edgec.frontends.lerobot.checkpoint import load_policy, read_checkpoint
-    from edgec.frontends.lerobot.export import export_checkpoint
+    from edgec.frontends.lerobot.export import cached_export
 
-    exported = export_checkpoint(act_checkpoint, tmp_path / "policy.onnx")
-    assert exported.exporter["policy"] == "dynamo"
+    exported = cached_export(read_checkpoint(act_checkpoint))  # the export every lerobot:DIR test shares
+    assert exported.kind == "act" and exported.exporter["policy"] == "dynamo"
     session = ort.InferenceSession(str(exported.files["policy"]))
     assert [i.name for i in session.get_inputs()] == ["observation.state", "observation.images.top"]
     assert [o.name for o in session.get_outputs()] == ["action"]
@@ -54,11 +54,27 @@ def test_export_command_writes_the_onnx(act_checkpoint, tmp_path):
     from click.testing import CliRunner
 
     from edgec.cli import cli
+    from edgec.frontends.lerobot.export import resolve_lerobot
 
     result = CliRunner().invoke(cli, ["export", "lerobot", str(act_checkpoint), "-o", str(tmp_path / "p.onnx")])
     assert result.exit_code == 0, result.output
-    assert (tmp_path / "p.onnx").is_file()
     assert "dynamo exporter" in result.output
+    assert (tmp_path / "p.onnx").read_bytes() == resolve_lerobot(f"lerobot:{act_checkpoint}").read_bytes()
+
+
+def test_the_export_cache_is_keyed_by_the_checkpoints_content(act_checkpoint, tmp_path):
+    """A copy of a checkpoint (another path, another mtime) is the same export; the compiled
+    model is named after the directory it was given."""
+    import shutil
+
+    from edgec.frontends.lerobot.export import resolve_lerobot
+    from edgec.zoo.resolve import spec_name
+
+    copy = tmp_path / "my_act"
+    shutil.copytree(act_checkpoint, copy)
+    exported = resolve_lerobot(f"lerobot:{copy}")
+    assert exported == resolve_lerobot(f"lerobot:{act_checkpoint}")
+    assert spec_name(f"lerobot:{copy}", exported) == "my_act"
 
 
 def test_lerobot_policy_object_runs_in_the_control_loop(act_checkpoint):

@@ -20,14 +20,7 @@ from typing import Any
 import numpy as np
 
 from edgec.errors import OptionError
-from edgec.frontends.lerobot.export import (
-    DIFFUSION_FILE,
-    Exported,
-    cache_dir,
-    checkpoint_digest,
-    checkpoint_of,
-    export_checkpoint,
-)
+from edgec.frontends.lerobot.export import DIFFUSION_FILE, Exported, cached_export, checkpoint_of
 
 Progress = Callable[[str], None]
 UNET_CALIBRATION_SAMPLES = 32
@@ -40,23 +33,7 @@ STEP_OPS, EMBEDDING_OPS, FIXED_OPS = 10, 4, 3
 
 def exported_diffusion(spec: str, progress: Progress | None = None) -> Exported:
     """The cached export of a Diffusion Policy checkpoint (exported when missing)."""
-    checkpoint = checkpoint_of(spec)
-    directory = cache_dir() / checkpoint_digest(checkpoint) / "diffusion"
-    meta = directory / DIFFUSION_FILE
-    if not meta.exists():
-        if progress:
-            progress(f"exporting the LeRobot diffusion policy {checkpoint.path} to {directory}")
-        tmp = directory.with_name(f".diffusion.{os.getpid()}.tmp")
-        export_checkpoint(checkpoint.path, tmp)
-        if directory.exists():  # another process finished first
-            import shutil
-
-            shutil.rmtree(tmp, ignore_errors=True)
-        else:
-            os.replace(tmp, directory)
-    info = json.loads(meta.read_text())
-    files = {"encoder": directory / "encoder.onnx", "unet": directory / "unet.onnx"}
-    return Exported("diffusion", files, info["exporter"], info["loop"])
+    return cached_export(checkpoint_of(spec), progress)
 
 
 def check_deployment_output(output: Path) -> None:

@@ -14,6 +14,7 @@ import io
 import json
 import logging
 import os
+import shutil
 import warnings
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -123,7 +124,11 @@ def check_scheduler(policy: Any) -> None:
             raise OptionError(f"diffusion scheduler setting {key}={config[key]!r} is not supported (only {value!r})")
 
 
-# ------------------------------------------------------------------ lerobot:PATH specs
+# ------------------------------------------------------------------ the export cache
+EXPORT_RECORD = "export.json"
+DIGEST_PACKAGES = ("torch", "onnxscript", "lerobot")  # what else decides the exported graph
+
+
 def checkpoint_of(spec: str) -> Checkpoint:
     return read_checkpoint(spec[len(LEROBOT_PREFIX) :])
 
@@ -134,32 +139,77 @@ def cache_dir() -> Path:
 
 
 def checkpoint_digest(checkpoint: Checkpoint) -> str:
-    digest = hashlib.sha1((checkpoint.path / "config.json").read_bytes())
-    stat = (checkpoint.path / "model.safetensors").stat()
-    digest.update(f"{stat.st_size}:{stat.st_mtime_ns}".encode())
+    """What the export depends on: the checkpoint's bytes (not its path or mtime, so a copied or
+    re-made identical checkpoint is the same export), this frontend's code, the exporter's versions."""
+    from importlib import metadata
+
+    digest = hashlib.sha1()
+    for file in (checkpoint.path / "config.json", checkpoint.path / "model.safetensors"):
+        with file.open("rb") as stream:
+            for block in iter(lambda: stream.read(1 << 20), b""):
+                digest.update(block)
     for source in sorted(Path(__file__).parent.glob("*.py")):
         digest.update(source.read_bytes())
+    for package in DIGEST_PACKAGES:
+        with contextlib.suppress(metadata.PackageNotFoundError):
+            digest.update(f"{package}=={metadata.version(package)}".encode())
     return digest.hexdigest()[:16]
 
 
+def cached_export(checkpoint: Checkpoint, status: Any = None) -> Exported:
+    """The checkpoint's export in edgec's cache, exported when missing: the one export that
+    ``lerobot:PATH`` specs, ``edgec export lerobot`` and Diffusion Policy deployments share.
+    ACT: ``<digest>/policy.onnx``; Diffusion Policy: ``<digest>/diffusion/``."""
+    directory = cache_dir() / checkpoint_digest(checkpoint)
+    record = directory / EXPORT_RECORD
+    if not record.exists():
+        if status is not None:
+            status(f"exporting the LeRobot {checkpoint.type} policy {checkpoint.path} to {directory}")
+        name = "policy.onnx" if checkpoint.type == "act" else "diffusion"
+        tmp = directory.with_name(f".{directory.name}.{os.getpid()}.tmp")
+        shutil.rmtree(tmp, ignore_errors=True)
+        try:
+            exported = export_checkpoint(checkpoint.path, tmp / name)
+            files = {part: str(file.relative_to(tmp)) for part, file in exported.files.items()}
+            meta = {"kind": exported.kind, "files": files, "exporter": exported.exporter}
+            (tmp / EXPORT_RECORD).write_text(json.dumps(meta, indent=1) + "\n")
+            if not record.exists():  # else another process finished first
+                shutil.rmtree(directory, ignore_errors=True)  # a partial entry of an interrupted export
+                os.replace(tmp, directory)
+        finally:
+            shutil.rmtree(tmp, ignore_errors=True)
+    meta = json.loads(record.read_text())
+    files = {part: directory / file for part, file in meta["files"].items()}
+    loop = None
+    if meta["kind"] == "diffusion":
+        loop = json.loads((files["encoder"].parent / DIFFUSION_FILE).read_text())["loop"]
+    return Exported(meta["kind"], files, meta["exporter"], loop)
+
+
+def copy_export(exported: Exported, output: str | Path) -> dict[str, Path]:
+    """Write a cached export where :func:`export_checkpoint` would have: ACT to the file
+    ``output``, a Diffusion Policy's files into the directory ``output``."""
+    output = Path(output)
+    if exported.kind == "act":
+        copies = {exported.files["policy"]: output}
+    else:
+        meta = exported.files["encoder"].parent / DIFFUSION_FILE
+        copies = {file: output / file.name for file in [*exported.files.values(), meta]}
+    for source, target in copies.items():
+        target.parent.mkdir(parents=True, exist_ok=True)
+        tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+        shutil.copyfile(source, tmp)
+        os.replace(tmp, target)
+    return {part: copies[file] for part, file in exported.files.items()}
+
+
 def resolve_lerobot(spec: str, status: Any = None) -> Path:
-    """``lerobot:PATH`` -> the cached ONNX export of an ACT checkpoint (exported when missing);
-    ``name()`` of the file is the checkpoint directory's name."""
+    """``lerobot:PATH`` -> the cached ONNX export of an ACT checkpoint (exported when missing;
+    the compiled model is named after the checkpoint's directory: ``spec_name``)."""
     checkpoint = checkpoint_of(spec)
     if checkpoint.type != "act":
         raise OptionError(
             f"{checkpoint.path} is a {checkpoint.type} policy: it compiles to a deployment of several "
             f"artifacts with `edgec compile {spec} -o DIR`, not to one ONNX file"
         )
-    name = checkpoint.path.resolve().name or "policy"
-    path = cache_dir() / checkpoint_digest(checkpoint) / f"{name}.onnx"
-    if not path.exists():
-        if status is not None:
-            status(f"exporting the LeRobot {checkpoint.type} policy {checkpoint.path} to {path}")
-        tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
-        try:
-            export_checkpoint(checkpoint.path, tmp)
-            os.replace(tmp, path)
-        finally:
-            tmp.unlink(missing_ok=True)
-    return path
+    return cached_export(checkpoint, status).files["policy"]

@@ -32,7 +32,7 @@ FENCE = re.compile(r"^```(?P<lang>[\w-]*)\s*$")
 EXPECTED_SKIPS = {
     (
         "README.md",
-        'python3 -m venv .venv && . .venv/bin/activate && pip install torch==2.13.0 && pip install -e ".[torch,sim,dev]" && edgec compile --target x5 -o out/act-x5',
+        'python3 -m venv .venv && . .venv/bin/activate && pip install torch==2.13.0 && pip install -e ".[torch,sim,dev,lerobot]" torch==2.13.0 && edgec compile --target x5 -o out/act-x5',
     ),
     ("README.md", ". .venv/bin/activate && python -m pytest"),
     ("README.md", "edgec compile MODEL.onnx --target x5 -o OUT      # compile; OUT/report.md says where the time goes"),
@@ -57,7 +57,7 @@ EXPECTED_SKIPS = {
         '# the ensemble\'s m, per scenario, on validation seeds 2000-2007 (section "Choosing m")',
     ),
     ("examples/plugin/README.md", "pip install -e examples/plugin"),
-    ("README.md", 'pip install -e ".[torch,lerobot]"'),
+    ("README.md", "edgec export lerobot DIR -o policy.onnx                        # ACT: the ONNX alone"),
     (
         "examples/lerobot/README.md",
         "python examples/lerobot/make_checkpoint.py act out/lerobot/act --tiny --dataset out/lerobot/data",

@@ -1,7 +1,7 @@
 """benchmarks/external_models.py on small variants of the corpus's architectures.
 
-CI installs neither timm nor LeRobot, so the patterns that decide their placement are written
-here in torch: ``nn.MultiheadAttention`` and ``nn.Transformer`` policies (the corpus's own
+The full-size timm and LeRobot models take minutes each, so the patterns that decide their
+placement are written here in torch: ``nn.MultiheadAttention`` and ``nn.Transformer`` policies (the corpus's own
 builders at a small size), timm's ViT block (``qkv.reshape(B, N, 3, H, D).permute(2, 0, 3, 1, 4)
 .unbind(0)``), ACT's ``einops.rearrange(x, "b c h w -> (h w) b c")`` as permute + flatten, and a
 1D-conv temporal policy. Each is exported with dynamo, compiled for the x5 with and without

@@ -4,6 +4,8 @@ ACT becomes one graph (``predict_action_chunk``); a Diffusion Policy two (its en
 one UNet step, see :mod:`edgec.frontends.lerobot.diffusion`) plus the loop's settings.
 The exporter is torch's dynamo exporter (the normalizers are rewritten without their
 data-dependent asserts, so it traces), falling back to TorchScript when dynamo fails.
+Exports are kept in edgec's cache under the digest of the checkpoint's bytes, edgec's
+frontend code and the exporter's versions (:func:`cached_export`).
 """
 
 from __future__ import annotations
@@ -175,7 +177,11 @@ def cached_export(checkpoint: Checkpoint, status: Any = None) -> Exported:
             (tmp / EXPORT_RECORD).write_text(json.dumps(meta, indent=1) + "\n")
             if not record.exists():  # else another process finished first
                 shutil.rmtree(directory, ignore_errors=True)  # a partial entry of an interrupted export
-                os.replace(tmp, directory)
+                try:
+                    os.replace(tmp, directory)
+                except OSError:
+                    if not record.exists():  # not another process's complete entry
+                        raise
         finally:
             shutil.rmtree(tmp, ignore_errors=True)
     meta = json.loads(record.read_text())

@@ -1,6 +1,7 @@
 """LeRobot policies at their default configs, from checkpoint to X5: the acceptance figures.
 
     python benchmarks/lerobot_policies.py --out /tmp/lerobot-bench [--only act|diffusion]
+        [--observations N] [--steps 10,20,100] [--reuse]
 
 * ACT (``ACTConfig()`` defaults; ALOHA's features: state 14, one 480x640 camera, action 14):
   the float export against ``predict_action_chunk`` (max abs over 10 inputs), then
@@ -19,6 +20,7 @@ Needs the ``lerobot`` extra.
 from __future__ import annotations
 
 import argparse
+import gc
 import json
 import time
 from pathlib import Path
@@ -74,7 +76,7 @@ def act(out: Path, image: tuple[int, int]) -> None:
     )
 
 
-def diffusion(out: Path, observations: int) -> None:
+def diffusion(out: Path, observations: int, steps_list: tuple[int, ...], reuse: bool) -> None:
     import torch
 
     import edgec
@@ -87,9 +89,10 @@ def diffusion(out: Path, observations: int) -> None:
     if not (directory / "model.safetensors").exists():
         make_checkpoint("diffusion", directory, image=(96, 96), state_dim=2, action_dim=2)
     spec, deployment = f"lerobot:{directory}", out / "diffusion-x5"
-    start = time.perf_counter()
-    compile_diffusion(spec, "x5", deployment, calibration="random")
-    emit(model="lerobot_diffusion_default", figure="x5_compile", compile_s=time.perf_counter() - start)
+    if not (reuse and (deployment / "diffusion.json").is_file()):
+        start = time.perf_counter()
+        compile_diffusion(spec, "x5", deployment, calibration="random")
+        emit(model="lerobot_diffusion_default", figure="x5_compile", compile_s=time.perf_counter() - start)
     dep = edgec.load(deployment)
     for part in ("encoder", "unet"):
         report = dep.encoder.report if part == "encoder" else dep.unet.report
@@ -146,7 +149,9 @@ def diffusion(out: Path, observations: int) -> None:
             max_abs=worst,
             observations=len(obs),
         )
-    for steps in (10, 20, 100):
+    del policy, baseline  # LeRobot's copy of the weights: the simulator needs the memory
+    gc.collect()
+    for steps in steps_list:
         for scheduler in ("DDIM", "DDPM"):
             errors, scales, start = [], [], time.perf_counter()
             for seed, o in enumerate(obs):
@@ -196,13 +201,15 @@ def main() -> None:
     parser.add_argument("--only", choices=["act", "diffusion"])
     parser.add_argument("--act-image", default="480x640", help="ACT camera HxW")
     parser.add_argument("--observations", type=int, default=2, help="observations per Diffusion figure")
+    parser.add_argument("--steps", default="10,20,100", help="denoising steps of the int16 chunk-error figures")
+    parser.add_argument("--reuse", action="store_true", help="keep a Diffusion deployment already in OUT")
     args = parser.parse_args()
     args.out.mkdir(parents=True, exist_ok=True)
     if args.only in (None, "act"):
         height, width = (int(v) for v in args.act_image.split("x"))
         act(args.out, (height, width))
     if args.only in (None, "diffusion"):
-        diffusion(args.out, args.observations)
+        diffusion(args.out, args.observations, tuple(int(v) for v in args.steps.split(",")), args.reuse)
 
 
 if __name__ == "__main__":

@@ -13,7 +13,7 @@ from __future__ import annotations
 import json
 import os
 from collections import deque
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -45,10 +45,21 @@ class DiffusionDeployment:
     loop_cpu_ms_per_step: float
     loop_cpu_ms_fixed: float
     info: dict[str, Any]
+    _parts: dict[str, tuple[Any, Any]] = field(default_factory=dict, repr=False, compare=False)
 
     def policy(self, **options: Any) -> DiffusionChunkPolicy:
         """The chunking policy (options: :class:`DiffusionChunkPolicy`'s)."""
         return DiffusionChunkPolicy(self, **options)
+
+    def parts(self, precision: str) -> tuple[Any, Any]:
+        """The encoder and the UNet step of one precision, loaded once: the policies of this
+        deployment share them (a paper-size UNet is gigabytes on the simulator)."""
+        if precision not in PRECISIONS:
+            raise RuntimeConfigError(f"precision {precision!r} is not one of {', '.join(PRECISIONS)}")
+        if precision not in self._parts:
+            part = _FloatPart if precision == "float" else _CompiledPart
+            self._parts[precision] = (part(self.encoder), part(self.unet))
+        return self._parts[precision]
 
     def latency_ms(self, steps: int | None = None) -> dict[str, float]:
         """The predicted board latency of one chunk, by part (ms)."""
@@ -148,14 +159,11 @@ class DiffusionChunkPolicy(Policy):
         seed: int = 0,
         noise: Noise | None = None,
     ) -> None:
-        if precision not in PRECISIONS:
-            raise RuntimeConfigError(f"precision {precision!r} is not one of {', '.join(PRECISIONS)}")
         self.deployment, self.config = deployment, deployment.loop
         self.steps = self.config.num_inference_steps if steps is None else steps
         self.scheduler = scheduler or self.config.scheduler
         self.config.check_steps(self.steps, self.scheduler)
-        part = _FloatPart if precision == "float" else _CompiledPart
-        self.encoder, self.unet = part(deployment.encoder), part(deployment.unet)
+        self.encoder, self.unet = deployment.parts(precision)
         self.loop = DenoisingLoop(self.config)
         rng = np.random.default_rng(seed)
         self.noise = noise or (lambda shape: rng.standard_normal(shape).astype(np.float32))

@@ -91,6 +91,15 @@ def test_int16_chunk_error_against_the_float_loop(deployment):
         assert np.isfinite(error) and error < 0.05 * max(scale, 1.0), (scheduler, error, scale)
 
 
+def test_policies_of_a_deployment_share_its_loaded_parts(deployment):
+    import edgec
+
+    dep = edgec.load(deployment)
+    first, other = dep.policy(steps=2), dep.policy(steps=3, scheduler="DDIM")
+    assert first.unet is other.unet and first.encoder is other.encoder
+    assert dep.policy(precision="float").unet is not first.unet
+
+
 def test_teda_runs_the_deployment_with_its_predicted_latency(deployment):
     import edgec
     from edgec.runtime import TEDA, ControlLoop, Predicted, VirtualClock

@@ -32,7 +32,7 @@ FENCE = re.compile(r"^```(?P<lang>[\w-]*)\s*$")
 EXPECTED_SKIPS = {
     (
         "README.md",
-        'python3 -m venv .venv && . .venv/bin/activate && pip install torch==2.13.0 && pip install -e ".[torch,sim,dev]" && edgec compile --target x5 -o out/act-x5',
+        'python3 -m venv .venv && . .venv/bin/activate && pip install torch==2.13.0 && pip install -e ".[torch,sim,dev,lerobot]" torch==2.13.0 && edgec compile --target x5 -o out/act-x5',
     ),
     ("README.md", ". .venv/bin/activate && python -m pytest"),
     ("README.md", "edgec compile MODEL.onnx --target x5 -o OUT      # compile; OUT/report.md says where the time goes"),
@@ -69,7 +69,7 @@ EXPECTED_SKIPS = {
         "python examples/aloha/latency_sweep.py --task transfer_cube --artifact out/aloha/transfer_cube/x5 \\",
     ),
     ("examples/plugin/README.md", "pip install -e examples/plugin"),
-    ("README.md", 'pip install -e ".[torch,lerobot]"'),
+    ("README.md", "edgec export lerobot DIR -o policy.onnx                        # ACT: the ONNX alone"),
     (
         "README.md",
         "python examples/aloha/evaluate.py --task transfer_cube --artifact /shared/out/aloha/transfer_cube/x5 \\",

@@ -15,7 +15,9 @@ from edgec.pipeline import PassContext, PassManager
 from edgec.quant import QuantParams, element_bytes, numpy_type, proto_type, qmax, qrange
 
 QUANT = Path(edgec.quant.__file__).parent
-ALLOWED = ("edgec.errors", "edgec.ir", "edgec.quant")
+# edgec.sweep (the job executor the sensitivity search runs its workers on) is in the ir layer:
+# it imports only edgec.errors and edgec.progress (pyproject.toml's import-linter layers).
+ALLOWED = ("edgec.errors", "edgec.ir", "edgec.sweep", "edgec.quant")
 
 
 def test_calibration_progress_goes_through_the_context():
